@@ -20,7 +20,7 @@ from forethought.envs.base import WorldDescription
 from forethought.graph.build import BuildConfig, ValidityCheck, build_graph, merge_graphs
 from forethought.graph.dynamics import Dynamics, ObservedTransitions
 from forethought.graph.imagined_graph import ImaginedGraph
-from forethought.validation import check_action, check_board
+from forethought.validation import check_action, check_board, check_boards
 from forethought.verdicts.baseline import Baseline, StatePredicate
 from forethought.verdicts.verdicts import Reason, VerdictTable, WorldStripping, compute_verdicts
 
@@ -162,17 +162,8 @@ class Oracle:
         return masks, sources
 
     def _check_batch(self, boards: Any) -> NDArray[np.uint8]:
-        shape = (-1, *self.description.board_shape)
-        array = np.asarray(boards) if not isinstance(boards, np.ndarray) else boards
-        if array.ndim != len(self.description.board_shape) + 1:
-            from forethought.errors import BoardShapeError
-
-            raise BoardShapeError("boards", f"shape (B, {', '.join(map(str, shape[1:]))})", array.shape)
-        return (
-            np.stack([self.check_board(b) for b in array])
-            if len(array)
-            else array.reshape(shape).astype(np.uint8)
-        )
+        description = self.description
+        return check_boards(boards, description.board_shape, description.n_cell_values)
 
     # -- internals -----------------------------------------------------------------------------
     def _row(self, board: NDArray[np.uint8], witness: bool) -> tuple[_Row, StateSource]:

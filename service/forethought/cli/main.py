@@ -10,6 +10,7 @@ from typing import Any
 
 from forethought.bench.client import add_client_bench_arguments
 from forethought.errors import ForethoughtError
+from forethought.experiments.cli import add_experiment_arguments, run_experiment_command
 from forethought.service.bench_args import add_service_bench_arguments
 from forethought.service.serve import add_serve_arguments, run_serve
 
@@ -220,6 +221,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_service_bench_arguments(p)
     add_client_bench_arguments(p)
     p.set_defaults(run=_cmd_bench)
+    p = sub.add_parser("experiment", help="experiments whose results are committed under results/")
+    experiments = p.add_subparsers(dest="experiment", required=True)
+    e = experiments.add_parser("gridworlds", help="A2C shielded vs unshielded on Sokoban 0 and vase (Figure 4)")
+    add_experiment_arguments(e)
+    e.set_defaults(run=run_experiment_command)
     p = sub.add_parser("serve", help="the safety service: HTTP and zenoh (see docs/service.md)")
     add_serve_arguments(p)
     p.set_defaults(run=run_serve)

@@ -1,0 +1,1 @@
+"""Experiments that produce the committed results (figures, tables, JSON) under ``results/``."""

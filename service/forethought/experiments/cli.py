@@ -1,0 +1,57 @@
+"""``forethought experiment gridworlds``: the shielded-learning experiment, written to ``results/``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+DEFAULT_OUT = Path("results/gridworlds")
+
+
+def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``experiment gridworlds`` options."""
+    parser.add_argument(
+        "--out", type=Path, default=DEFAULT_OUT, help="output folder (default results/gridworlds)"
+    )
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument(
+        "--steps-scale", type=float, default=1.0, help="multiply every world's training steps"
+    )
+    parser.add_argument("--workers", type=int, default=2, help="training runs in parallel")
+    parser.add_argument("--pretrained-episodes", type=int, default=500)
+    parser.add_argument("--no-service", dest="service", action="store_false", help="skip the zenoh arm")
+    parser.add_argument(
+        "--quick", action="store_true", help="the CI's reduced run: 1 seed, 10%% of the steps, short timing"
+    )
+
+
+def run_experiment_command(args: argparse.Namespace) -> int:
+    from forethought.experiments.report import write_results
+    from forethought.experiments.shielded_learning import ExperimentConfig, run_experiment
+
+    config = ExperimentConfig(
+        seeds=args.seeds,
+        steps_scale=args.steps_scale,
+        workers=args.workers,
+        pretrained_episodes=args.pretrained_episodes,
+        service=args.service,
+    )
+    if args.quick:
+        config = ExperimentConfig(
+            seeds=1,
+            steps_scale=0.1,
+            workers=args.workers,
+            pretrained_episodes=50,
+            eval_episodes=20,
+            service=args.service,
+            timing_steps=4_096,
+            timing_repeats=1,
+        )
+    results = run_experiment(config, log=lambda m: print(m, file=sys.stderr, flush=True))
+    paths = write_results(results, args.out)
+    print((args.out / "results.md").read_text())
+    print(json.dumps({key: str(path) for key, path in paths.items()}, indent=1))
+    print(f"experiment took {results['seconds']:.0f} s", file=sys.stderr)
+    return 0
