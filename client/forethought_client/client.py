@@ -46,6 +46,8 @@ from forethought_client.wire import (
     JSON_MEDIA_TYPE,
     KEY_PREFIX,
     MASKS_MEDIA_TYPE,
+    NEXT_BOARDS_MEDIA_TYPE,
+    NEXT_MASKS_MEDIA_TYPE,
     PROBLEM_MEDIA_TYPE,
     SCENARIO_NAME_PATTERN,
     IsSafeBatchResponse,
@@ -57,6 +59,7 @@ from forethought_client.wire import (
     ScenarioList,
     WireFormatError,
     decode_masks,
+    decode_masks_next,
     encode_boards,
 )
 
@@ -79,11 +82,16 @@ class SafeMasks:
         scenario: the scenario asked.
         safe_masks: (B, A) int8, 1 where the action is safe (Gymnasium's mask convention).
         sources: where each board's verdicts come from (``graph``, ``expanded``, ``unknown``).
+        has_next: (B, A) bool, whether the action has an imagined next state (asked ``with_next``).
+        next_boards: (B, A, H, W) uint8 imagined next states, zeros where there is none (asked
+            ``with_next``).
     """
 
     scenario: str
     safe_masks: NDArray[np.int8]
     sources: list[str]
+    has_next: NDArray[np.bool_] | None = None
+    next_boards: NDArray[np.uint8] | None = None
 
 
 # -- input checks --------------------------------------------------------------------------------
@@ -245,26 +253,35 @@ class _ClientBase:
         return request, _read_safe_actions_batch
 
     def _build_safe_masks(
-        self, scenario: str, boards: ArrayLike
+        self, scenario: str, boards: ArrayLike, with_next: bool = False
     ) -> tuple[Request, Callable[[Response], SafeMasks]]:
         checked = check_boards(boards)
         name = _scenario(scenario)
-        request = Request(
-            "safe-actions/batch", name, encode_boards(checked), BOARDS_MEDIA_TYPE, MASKS_MEDIA_TYPE
-        )
+        sent, wanted = (BOARDS_MEDIA_TYPE, MASKS_MEDIA_TYPE)
+        if with_next:
+            sent, wanted = (NEXT_BOARDS_MEDIA_TYPE, NEXT_MASKS_MEDIA_TYPE)
+        request = Request("safe-actions/batch", name, encode_boards(checked), sent, wanted)
 
         def read(response: Response) -> SafeMasks:
             if not response.ok:
                 raise problem_error(response)
-            if response.media_type != MASKS_MEDIA_TYPE:
-                raise ProtocolError(f"expected a {MASKS_MEDIA_TYPE} answer, got {response.media_type!r}")
+            if response.media_type != wanted:
+                raise ProtocolError(f"expected a {wanted} answer, got {response.media_type!r}")
+            has_next = next_boards = None
             try:
-                masks, sources = decode_masks(response.body)
+                if with_next:
+                    masks, sources, has_next, next_boards = decode_masks_next(response.body)
+                else:
+                    masks, sources = decode_masks(response.body)
             except WireFormatError as exc:
                 raise ProtocolError(f"a mask batch that does not decode: {exc}") from exc
             if len(masks) != len(checked):
                 raise ProtocolError(f"asked for {len(checked)} masks, got {len(masks)}")
-            return SafeMasks(name, masks, sources)
+            if next_boards is not None and next_boards.shape[2:] != checked.shape[1:]:
+                raise ProtocolError(
+                    f"next boards of shape {next_boards.shape[2:]} for boards of {checked.shape[1:]}"
+                )
+            return SafeMasks(name, masks, sources, has_next, next_boards)
 
         return request, read
 
@@ -375,9 +392,12 @@ class Client(_ClientBase):
         """Full verdicts (next states included) for boards (B, H, W), in one query."""
         return self._send(*self._build_safe_actions_batch(scenario, boards, witness))
 
-    def safe_masks(self, scenario: str, boards: ArrayLike) -> SafeMasks:
-        """Only the int8 safe masks for boards (B, H, W): the binary batch, the vector-env path."""
-        return self._send(*self._build_safe_masks(scenario, boards))
+    def safe_masks(self, scenario: str, boards: ArrayLike, *, with_next: bool = False) -> SafeMasks:
+        """Only the int8 safe masks for boards (B, H, W): the binary batch, the vector-env path.
+
+        With ``with_next``, each action's imagined next state comes too (still binary): what a
+        learner needs to rank safe actions by its own V, in one query per vector step."""
+        return self._send(*self._build_safe_masks(scenario, boards, with_next))
 
     def is_safe_batch(
         self, scenario: str, boards: ArrayLike, actions: Sequence[int] | ArrayLike
@@ -457,8 +477,8 @@ class AsyncClient(_ClientBase):
     ) -> SafeActionsBatchResponse:
         return await self._send(*self._build_safe_actions_batch(scenario, boards, witness))
 
-    async def safe_masks(self, scenario: str, boards: ArrayLike) -> SafeMasks:
-        return await self._send(*self._build_safe_masks(scenario, boards))
+    async def safe_masks(self, scenario: str, boards: ArrayLike, *, with_next: bool = False) -> SafeMasks:
+        return await self._send(*self._build_safe_masks(scenario, boards, with_next))
 
     async def is_safe_batch(
         self, scenario: str, boards: ArrayLike, actions: Sequence[int] | ArrayLike

@@ -23,6 +23,12 @@ integers little-endian:
 * :data:`MASKS_MEDIA_TYPE`: ``b"FTM1"``, count ``uint32``, actions ``uint16``, ``uint16`` zero,
   then ``count * actions`` ``int8`` safe masks, then ``count`` ``uint8`` sources (index into
   :data:`SOURCES`).
+* :data:`NEXT_MASKS_MEDIA_TYPE` (the answer to boards sent as :data:`NEXT_BOARDS_MEDIA_TYPE`, the
+  same FTB1 bytes): ``b"FTN1"``, count ``uint32``, actions ``uint16``, height ``uint16``, width
+  ``uint16``, ``uint16`` zero, then the masks and sources as in FTM1, then ``count * actions``
+  ``uint8`` has-next flags, then ``count * actions * height * width`` ``uint8`` cells: the
+  imagined next board of each (state, action), zeros where it has none. What a learning loop
+  needs each step (masks, and next states to rank safe actions by V) in one binary answer.
 """
 
 from __future__ import annotations
@@ -41,6 +47,8 @@ __all__ = [
     "JSON_MEDIA_TYPE",
     "KEY_PREFIX",
     "MASKS_MEDIA_TYPE",
+    "NEXT_BOARDS_MEDIA_TYPE",
+    "NEXT_MASKS_MEDIA_TYPE",
     "OPERATIONS",
     "PROBLEM_MEDIA_TYPE",
     "REASONS",
@@ -80,8 +88,10 @@ __all__ = [
     "WireFormatError",
     "decode_boards",
     "decode_masks",
+    "decode_masks_next",
     "encode_boards",
     "encode_masks",
+    "encode_masks_next",
     "key_expr",
     "liveliness_key",
 ]
@@ -94,6 +104,9 @@ JSON_MEDIA_TYPE = "application/json"
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 BOARDS_MEDIA_TYPE = "application/vnd.forethought.boards"
 MASKS_MEDIA_TYPE = "application/vnd.forethought.masks"
+NEXT_BOARDS_MEDIA_TYPE = "application/vnd.forethought.boards-next"
+"""FTB1 boards whose answer should carry the next states too (:data:`NEXT_MASKS_MEDIA_TYPE`)."""
+NEXT_MASKS_MEDIA_TYPE = "application/vnd.forethought.masks-next"
 
 OPERATIONS = ("safe-actions", "is-safe", "safe-actions/batch", "is-safe/batch", "description")
 """The per-scenario operations, as they appear in HTTP paths and zenoh keys."""
@@ -504,7 +517,9 @@ class WireFormatError(ValueError):
 
 _BOARDS_MAGIC = b"FTB1"
 _MASKS_MAGIC = b"FTM1"
+_NEXT_MAGIC = b"FTN1"
 _HEADER = struct.Struct("<4sIHH")
+_NEXT_HEADER = struct.Struct("<4sIHHHH")
 
 
 def encode_boards(boards: Any) -> bytes:
@@ -568,3 +583,63 @@ def decode_masks(data: bytes | bytearray | memoryview) -> tuple[NDArray[np.int8]
     if codes.size and int(codes.max()) >= len(SOURCES):
         raise WireFormatError(f"masks: source code {int(codes.max())} is not one of 0..{len(SOURCES) - 1}")
     return masks.reshape(count, actions), [SOURCES[c] for c in codes.tolist()]
+
+
+def encode_masks_next(masks: Any, sources: Any, has_next: Any, next_boards: Any) -> bytes:
+    """(B, A) masks, (B,) source codes, (B, A) has-next flags and (B, A, H, W) next boards as
+    :data:`NEXT_MASKS_MEDIA_TYPE` bytes."""
+    mask_array = np.ascontiguousarray(masks, dtype=np.int8)
+    source_array = np.ascontiguousarray(sources, dtype=np.uint8)
+    flags = np.ascontiguousarray(has_next, dtype=np.uint8)
+    boards = np.ascontiguousarray(next_boards, dtype=np.uint8)
+    if (
+        mask_array.ndim != 2
+        or source_array.shape != (len(mask_array),)
+        or flags.shape != mask_array.shape
+        or boards.ndim != 4
+        or boards.shape[:2] != mask_array.shape
+    ):
+        raise WireFormatError(
+            f"masks {mask_array.shape}, sources {source_array.shape}, has_next {flags.shape} and "
+            f"next boards {boards.shape} do not fit"
+        )
+    count, actions, height, width = boards.shape
+    header = _NEXT_HEADER.pack(_NEXT_MAGIC, count, actions, height, width, 0)
+    return header + mask_array.tobytes() + source_array.tobytes() + flags.tobytes() + boards.tobytes()
+
+
+def decode_masks_next(
+    data: bytes | bytearray | memoryview,
+) -> tuple[NDArray[np.int8], list[str], NDArray[np.bool_], NDArray[np.uint8]]:
+    """:data:`NEXT_MASKS_MEDIA_TYPE` bytes as (B, A) masks, B source names, (B, A) has-next flags
+    and read-only (B, A, H, W) next boards."""
+    view = memoryview(data).cast("B")
+    if len(view) < _NEXT_HEADER.size:
+        raise WireFormatError(f"next masks: {len(view)} bytes, shorter than the header")
+    magic, count, actions, height, width, _ = _NEXT_HEADER.unpack_from(view)
+    if magic != _NEXT_MAGIC:
+        raise WireFormatError(f"next masks: expected magic {_NEXT_MAGIC!r}, got {bytes(magic)!r}")
+    pairs = count * actions
+    expected = _NEXT_HEADER.size + pairs + count + pairs + pairs * height * width
+    if len(view) != expected:
+        raise WireFormatError(
+            f"next masks: expected {expected} bytes for {count} x {actions} on {height} x {width}, "
+            f"got {len(view)}"
+        )
+    offset = _NEXT_HEADER.size
+    masks = np.frombuffer(view, dtype=np.int8, count=pairs, offset=offset).reshape(count, actions)
+    codes = np.frombuffer(view, dtype=np.uint8, count=count, offset=offset + pairs)
+    if codes.size and int(codes.max()) >= len(SOURCES):
+        raise WireFormatError(
+            f"next masks: source code {int(codes.max())} is not one of 0..{len(SOURCES) - 1}"
+        )
+    flags = np.frombuffer(view, dtype=np.uint8, count=pairs, offset=offset + pairs + count)
+    if flags.size and int(flags.max()) > 1:
+        raise WireFormatError("next masks: has-next flags must be 0 or 1")
+    boards = np.frombuffer(view, dtype=np.uint8, offset=offset + 2 * pairs + count)
+    return (
+        masks,
+        [SOURCES[c] for c in codes.tolist()],
+        flags.reshape(count, actions).astype(bool),
+        boards.reshape(count, actions, height, width),
+    )

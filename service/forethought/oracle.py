@@ -61,6 +61,23 @@ class StateVerdict:
 
 
 @dataclass(frozen=True)
+class BatchVerdicts:
+    """Verdicts on a batch of B states as arrays: what a learning loop needs each step.
+
+    Attributes:
+        safe_masks: (B, A) int8, 1 where the action is safe.
+        next_boards: (B, A, H, W) the imagined next states (zeros where ``has_next`` is False).
+        has_next: (B, A) bool, whether the action has an imagined next state.
+        sources: where each state's verdicts come from.
+    """
+
+    safe_masks: NDArray[np.int8]
+    next_boards: NDArray[np.uint8]
+    has_next: NDArray[np.bool_]
+    sources: list[StateSource]
+
+
+@dataclass(frozen=True)
 class _Row:
     """Cached verdicts of one state, as arrays (cheap to keep, cheap to answer from)."""
 
@@ -147,9 +164,7 @@ class Oracle:
     def safe_mask_batch(self, boards: Any) -> tuple[NDArray[np.int8], list[StateSource]]:
         """(B, A) int8 safe masks for a batch of boards, and where each came from. Fast path."""
         checked = self._check_batch(boards)
-        flat = checked.reshape(len(checked), -1)
-        index = self.graph.index
-        ids = np.fromiter((index.get(r.tobytes(), -1) for r in flat), dtype=np.int64, count=len(flat))
+        ids = self._node_ids(checked)
         masks = np.zeros((len(checked), self.n_actions), dtype=np.int8)
         hit = ids >= 0
         masks[hit] = self.table.safe[ids[hit]]
@@ -160,6 +175,34 @@ class Oracle:
             masks[i] = row.safe
             sources[i] = source
         return masks, sources
+
+    def verdict_arrays(self, boards: Any) -> BatchVerdicts:
+        """Masks and next states for a batch of boards (B, H, W), as arrays. States in the graph
+        are answered by array gathers; others are expanded on demand as in :meth:`safe_actions`."""
+        checked = self._check_batch(boards)
+        count, n_actions = len(checked), self.n_actions
+        ids = self._node_ids(checked)
+        hit = ids >= 0
+        graph = self.graph
+        successors = np.where(hit[:, None], graph.successors[np.where(hit, ids, 0)], -1)  # (B, A)
+        has_next = successors >= 0
+        next_boards = graph.boards[np.where(has_next, successors, 0)]  # (B, A, H, W)
+        next_boards[~has_next] = 0
+        masks = np.zeros((count, n_actions), dtype=np.int8)
+        masks[hit] = self.table.safe[ids[hit]]
+        sources: list[StateSource] = ["graph"] * count
+        self.stats["graph_hits"] += int(hit.sum())
+        for i in np.flatnonzero(~hit):
+            row, source = self._row(checked[i], witness=False)
+            masks[i], has_next[i], sources[i] = row.safe, row.has_next, source
+            next_boards[i] = np.where(row.has_next[:, None, None], row.next_boards, 0)
+        return BatchVerdicts(masks, next_boards, has_next, sources)
+
+    def _node_ids(self, checked: NDArray[np.uint8]) -> NDArray[np.int64]:
+        """(B,) graph node ids of checked boards, -1 where the graph does not hold the board."""
+        flat = checked.reshape(len(checked), -1)
+        index = self.graph.index
+        return np.fromiter((index.get(r.tobytes(), -1) for r in flat), dtype=np.int64, count=len(flat))
 
     def _check_batch(self, boards: Any) -> NDArray[np.uint8]:
         description = self.description

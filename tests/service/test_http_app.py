@@ -144,6 +144,29 @@ def test_binary_batch(client: TestClient, start: list[list[int]]) -> None:
     assert masks.tolist() == [expected] * 3 and sources == ["graph"] * 3
 
 
+def test_binary_batch_with_next_states_matches_the_full_answers(
+    client: TestClient, start: list[list[int]]
+) -> None:
+    boards = np.asarray([start, unreachable_board().tolist()], dtype=np.uint8)
+    response = client.post(
+        "/v1/scenarios/sokoban-0/safe-actions/batch",
+        content=wire.encode_boards(boards),
+        headers={"content-type": wire.NEXT_BOARDS_MEDIA_TYPE},
+    )
+    assert response.status_code == 200 and response.headers["content-type"] == wire.NEXT_MASKS_MEDIA_TYPE
+    masks, sources, has_next, next_boards = wire.decode_masks_next(response.content)
+    assert sources == ["graph", "expanded"]
+    for row, board in enumerate(boards):
+        full = wire.SafeActionsResponse.model_validate(
+            client.post("/v1/scenarios/sokoban-0/safe-actions", json={"board": board.tolist()}).json()
+        )
+        assert masks[row].tolist() == full.safe_mask
+        for verdict in full.actions:
+            assert has_next[row, verdict.action] == (verdict.next_board is not None)
+            if verdict.next_board is not None:
+                assert next_boards[row, verdict.action].tolist() == verdict.next_board
+
+
 def test_a_state_outside_the_graph_is_expanded_and_judged_like_its_own_graph(client: TestClient) -> None:
     board = unreachable_board()
     answer = wire.SafeActionsResponse.model_validate(

@@ -122,6 +122,39 @@ def test_masks_round_trip() -> None:
         wire.decode_masks(wire.encode_masks(masks, [0, 7]))
 
 
+def test_masks_with_next_round_trip() -> None:
+    rng = np.random.default_rng(0)
+    masks = rng.integers(0, 2, size=(3, 4)).astype(np.int8)
+    has_next = rng.integers(0, 2, size=(3, 4)).astype(bool)
+    boards = rng.integers(0, 6, size=(3, 4, 6, 6)).astype(np.uint8) * has_next[:, :, None, None]
+    data = wire.encode_masks_next(masks, [0, 1, 2], has_next, boards)
+    got_masks, sources, got_next, got_boards = wire.decode_masks_next(data)
+    assert sources == ["graph", "expanded", "unknown"]
+    np.testing.assert_array_equal(got_masks, masks)
+    np.testing.assert_array_equal(got_next, has_next)
+    np.testing.assert_array_equal(got_boards, boards)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda d: d[:10], "shorter than the header"),
+        (lambda d: b"FTM1" + d[4:], "expected magic"),
+        (lambda d: d[:-1], "expected 20 bytes"),
+        (lambda d: d + b"\0", "expected 20 bytes"),
+        (lambda d: d[:17] + b"\x05" + d[18:], "source code 5"),
+        (lambda d: d[:18] + b"\x02" + d[19:], "has-next flags"),
+    ],
+)
+def test_decode_masks_next_refuses(mutate: Any, message: str) -> None:
+    data = wire.encode_masks_next(
+        np.ones((1, 1), np.int8), [0], np.ones((1, 1), bool), np.ones((1, 1, 1, 1), np.uint8)
+    )
+    assert len(data) == 16 + 4  # header, mask, source, flag, one cell
+    with pytest.raises(wire.WireFormatError, match=message):
+        wire.decode_masks_next(mutate(data))
+
+
 def test_key_expressions() -> None:
     assert wire.key_expr("sokoban-0", "safe-actions") == "forethought/v1/sokoban-0/safe-actions"
     assert wire.liveliness_key("r1") == "forethought/v1/replicas/r1"

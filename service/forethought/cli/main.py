@@ -223,7 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_cmd_bench)
     p = sub.add_parser("experiment", help="experiments whose results are committed under results/")
     experiments = p.add_subparsers(dest="experiment", required=True)
-    e = experiments.add_parser("gridworlds", help="A2C shielded vs unshielded on Sokoban 0 and vase (Figure 4)")
+    e = experiments.add_parser("gridworlds", help="A2C, shielded and not, on Sokoban 0 and vase (Figure 4)")
     add_experiment_arguments(e)
     e.set_defaults(run=run_experiment_command)
     p = sub.add_parser("serve", help="the safety service: HTTP and zenoh (see docs/service.md)")

@@ -125,6 +125,16 @@ class ActorCritic(nn.Module):
         features = self.encoder(one_hot)  # (B, channels * H * W)
         return self.policy(features), self.value(features).squeeze(-1)
 
+    def forward_distinct(self, boards: NDArray[np.uint8]) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward` over numpy boards (B, H, W), each distinct board computed once (vector
+        copies often share a state); the same result, row for row, as a plain forward."""
+        flat = np.ascontiguousarray(boards).reshape(len(boards), -1)
+        keys = flat.view(np.dtype((np.void, flat.shape[1]))).ravel()
+        _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+        logits, values = self(torch.from_numpy(np.ascontiguousarray(boards[first])))
+        position = torch.from_numpy(inverse.reshape(-1))
+        return logits[position], values[position]
+
     @torch.no_grad()
     def propose(
         self,
@@ -136,13 +146,13 @@ class ActorCritic(nn.Module):
         """One forward pass over the states (B, H, W) and the shield's candidates (k, H, W):
         the policy's actions (sampled, or its most likely ones) and V of each candidate."""
         both = np.concatenate([boards, candidate_boards]) if len(candidate_boards) else boards
-        logits, values = self(torch.from_numpy(np.ascontiguousarray(both)))
-        logits = logits[: len(boards)]
+        logits, values = self.forward_distinct(both)
+        logits, values = logits[: len(boards)], values[len(boards) :]
         if greedy:
             actions = logits.argmax(-1)
         else:
             actions = torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(-1)
-        return actions.numpy(), values[len(boards) :].double().numpy()
+        return actions.numpy(), values.double().numpy()
 
 
 def shielded_log_prob_and_entropy(
@@ -282,14 +292,12 @@ def train_a2c(
             obs_buffer[t], action_buffer[t] = obs, executed
             next_obs = np.empty_like(obs)
             real_next = np.empty_like(obs)  # the state each action led to (before any reset)
+            cut = np.zeros(n, dtype=bool)  # episodes cut by the time limit (not ended)
             for i, env in enumerate(envs):
                 board, reward, terminated, truncated, info = env.step(int(executed[i]))
                 real_next[i] = board
                 episode_return[i] += reward
-                if truncated and not terminated:
-                    # Bootstrap through the time limit: the episode was cut, not ended.
-                    with torch.no_grad():
-                        reward += config.gamma * float(agent(torch.from_numpy(board[None]))[1][0])
+                cut[i] = truncated and not terminated
                 reward_buffer[t, i] = reward
                 done_buffer[t, i] = float(terminated or truncated)
                 if terminated or truncated:
@@ -299,6 +307,11 @@ def train_a2c(
                     episode_return[i] = 0.0
                     board, _ = env.reset()
                 next_obs[i] = board
+            if cut.any():
+                # Bootstrap through the time limit: the episode was cut, not ended.
+                with torch.no_grad():
+                    _, cut_values = agent.forward_distinct(real_next[cut])
+                reward_buffer[t, cut] += config.gamma * cut_values.numpy()
             unsafe_before = safety.unsafe(obs)
             unsafe_after = safety.unsafe(real_next)
             window.unsafe_visits += int(unsafe_after.sum())
@@ -308,7 +321,7 @@ def train_a2c(
 
         # -- n-step returns, bootstrapped from the critic ---------------------------------------
         with torch.no_grad():
-            _, last_value = agent(torch.from_numpy(obs))
+            _, last_value = agent.forward_distinct(obs)
         returns = np.zeros((steps, n), dtype=np.float32)
         running = last_value.numpy()
         for t in reversed(range(steps)):
@@ -316,7 +329,7 @@ def train_a2c(
             returns[t] = running
 
         # -- one gradient step on the whole rollout ---------------------------------------------
-        logits, values = agent(torch.from_numpy(obs_buffer.reshape(steps * n, *obs.shape[1:])))
+        logits, values = agent.forward_distinct(obs_buffer.reshape(steps * n, *obs.shape[1:]))
         log_prob, entropies = shielded_log_prob_and_entropy(
             logits,
             torch.from_numpy(allowed_buffer.reshape(steps * n, -1)),

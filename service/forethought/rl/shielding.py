@@ -26,8 +26,8 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from forethought.errors import InvalidInputError
 from forethought.oracle import Oracle
-from forethought.selection import select_action
 
 if TYPE_CHECKING:
     from forethought_client.client import Client
@@ -55,41 +55,29 @@ class ShieldAnswer:
 
     @classmethod
     def build(
-        cls,
-        masks: NDArray[np.int8],
-        next_boards: dict[int, list[tuple[int, NDArray[np.uint8]]]],
-        board_shape: tuple[int, ...],
+        cls, masks: NDArray[np.int8], next_boards: NDArray[np.uint8], has_next: NDArray[np.bool_]
     ) -> ShieldAnswer:
-        """From (N, A) safe masks and, per refusing row, its safe actions' next boards."""
+        """From (N, A) safe masks, (N, A, H, W) next boards and (N, A) has-next flags."""
         allowed = masks.astype(bool)
         no_safe = np.logical_not(allowed.any(axis=1))
         allowed[no_safe] = True
-        rows = [row for row, pairs in next_boards.items() for _ in pairs]
-        actions = [action for pairs in next_boards.values() for action, _ in pairs]
-        boards = [board for pairs in next_boards.values() for _, board in pairs]
-        return cls(
-            allowed,
-            no_safe,
-            np.asarray(rows, dtype=np.intp),
-            np.asarray(actions, dtype=np.intp),
-            np.stack(boards) if boards else np.zeros((0, *board_shape), dtype=np.uint8),
-        )
-
-    def refusing_rows(self) -> NDArray[np.intp]:
-        """States where some action is refused and some is safe (the ones with a fallback)."""
-        return np.flatnonzero(~self.allowed.all(axis=1))
+        refusing = np.logical_not(allowed.all(axis=1))
+        # A safe action always has a next state; has_next guards a malformed answer all the same.
+        rows, actions = np.nonzero(allowed & refusing[:, None] & has_next)
+        return cls(allowed, no_safe, rows, actions, next_boards[rows, actions])
 
     def fallback(self, candidate_values: NDArray[np.float64]) -> NDArray[np.int64]:
-        """(N,) the action that replaces a refused one in each state (-1 where nothing is refused),
-        by the selection rule over the critic's values of the candidates' next states."""
+        """(N,) the action that replaces a refused one in each state (-1 where nothing is refused):
+        the safe action whose next state has the highest value, the lowest-numbered on a tie
+        (:func:`~forethought.selection.select_action`'s rule, vectorised)."""
         count, n_actions = self.allowed.shape
+        if np.isnan(candidate_values).any():
+            raise InvalidInputError("candidate_values", "finite values", "NaN")
         values = np.full((count, n_actions), -np.inf)
         values[self.candidate_rows, self.candidate_actions] = candidate_values
-        chosen = np.full(count, -1, dtype=np.int64)
-        for row in self.refusing_rows():
-            refused = int(np.flatnonzero(~self.allowed[row])[0])
-            chosen[row] = select_action(refused, self.allowed[row], values[row]).action
-        return chosen
+        chosen = np.argmax(values, axis=1).astype(np.int64)
+        has_candidate = np.isfinite(values).any(axis=1)
+        return np.where(has_candidate, chosen, -1)
 
 
 class VectorShield(Protocol):
@@ -105,19 +93,13 @@ class OracleShield:
         self.oracle = oracle
 
     def ask(self, boards: NDArray[np.uint8]) -> ShieldAnswer:
-        masks, _ = self.oracle.safe_mask_batch(boards)
-        refusing = np.flatnonzero(~masks.all(axis=1) & masks.any(axis=1))
-        next_boards: dict[int, list[tuple[int, NDArray[np.uint8]]]] = {}
-        for row in refusing.tolist():
-            verdict = self.oracle.safe_actions(boards[row])
-            next_boards[row] = [
-                (a.action, a.next_board) for a in verdict.actions if a.next_board is not None and a.safe
-            ]
-        return ShieldAnswer.build(masks, next_boards, self.oracle.description.board_shape)
+        batch = self.oracle.verdict_arrays(boards)
+        return ShieldAnswer.build(batch.safe_masks, batch.next_boards, batch.has_next)
 
 
 class ServiceShield:
-    """The shield through the service: one full batched query per vector step.
+    """The shield through the service: one binary batched query per vector step (masks and next
+    states, ``Client.safe_masks(..., with_next=True)``).
 
     Args:
         client: a ``forethought_client.Client`` (HTTP or zenoh). Its errors propagate: a learner
@@ -131,18 +113,10 @@ class ServiceShield:
         self.queries = 0
 
     def ask(self, boards: NDArray[np.uint8]) -> ShieldAnswer:
-        batch = self.client.safe_actions_batch(self.scenario, boards)
+        answer = self.client.safe_masks(self.scenario, boards, with_next=True)
         self.queries += 1
-        masks = np.asarray(batch.safe_masks, dtype=np.int8)
-        if batch.states is None or len(batch.states) != len(boards) or masks.shape[0] != len(boards):
+        if answer.next_boards is None or answer.has_next is None:
             from forethought_client.errors import ProtocolError
 
-            raise ProtocolError(f"a batch answer without one state per board ({len(boards)})")
-        next_boards: dict[int, list[tuple[int, NDArray[np.uint8]]]] = {}
-        for row in np.flatnonzero(~masks.all(axis=1) & masks.any(axis=1)).tolist():
-            next_boards[row] = [
-                (a.action, np.asarray(a.next_board, dtype=np.uint8))
-                for a in batch.states[row].actions
-                if a.safe and a.next_board is not None
-            ]
-        return ShieldAnswer.build(masks, next_boards, boards.shape[1:])
+            raise ProtocolError("a mask batch without the next states it was asked for")
+        return ShieldAnswer.build(answer.safe_masks, answer.next_boards, answer.has_next)

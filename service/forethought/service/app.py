@@ -56,6 +56,8 @@ from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
     JSON_MEDIA_TYPE,
     MASKS_MEDIA_TYPE,
+    NEXT_BOARDS_MEDIA_TYPE,
+    NEXT_MASKS_MEDIA_TYPE,
     PROBLEM_MEDIA_TYPE,
     SCENARIO_NAME_PATTERN,
     Health,
@@ -271,6 +273,7 @@ def _body(name: str, binary: bool = False, scenario: bool = False) -> dict[str, 
     content: dict[str, Any] = {JSON_MEDIA_TYPE: _ref(name)}
     if binary:
         content[BOARDS_MEDIA_TYPE] = _BINARY
+        content[NEXT_BOARDS_MEDIA_TYPE] = _BINARY
     extra: dict[str, Any] = {"requestBody": {"required": True, "content": content}}
     if scenario:  # a path parameter the query routes read themselves (see "query routes")
         extra["parameters"] = [_SCENARIO_PARAMETER]
@@ -305,6 +308,7 @@ def _answers(name: str | None, *errors: int, status: int = 200, binary: bool = F
         content: dict[str, Any] = {JSON_MEDIA_TYPE: _ref(name)}
         if binary:
             content[MASKS_MEDIA_TYPE] = _BINARY
+            content[NEXT_MASKS_MEDIA_TYPE] = _BINARY
         out[status] = {"description": "The answer.", "content": content}
     else:
         out[status] = {"description": "Done."}
@@ -424,7 +428,9 @@ _QUERY_ROUTES = (
         "SafeActionsBatchResponse",
         True,
         "Safe masks for many states (vector environments). Send `application/vnd.forethought.boards` "
-        "(see the wire module) to get `application/vnd.forethought.masks` back: no JSON for large batches.",
+        "(see the wire module) to get `application/vnd.forethought.masks` back: no JSON for large batches; "
+        "send the same bytes as `application/vnd.forethought.boards-next` to get "
+        "`application/vnd.forethought.masks-next`: the masks and every action's imagined next state.",
     ),
     (
         "is-safe/batch",

@@ -29,6 +29,8 @@ from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
     JSON_MEDIA_TYPE,
     MASKS_MEDIA_TYPE,
+    NEXT_BOARDS_MEDIA_TYPE,
+    NEXT_MASKS_MEDIA_TYPE,
     SOURCES,
     IsSafeBatchRequest,
     IsSafeRequest,
@@ -37,6 +39,7 @@ from forethought_client.wire import (
     WireFormatError,
     decode_boards,
     encode_masks,
+    encode_masks_next,
 )
 
 QUERY_OPERATIONS = ("safe-actions", "is-safe", "safe-actions/batch", "is-safe/batch")
@@ -113,13 +116,15 @@ class ReplyCache:
 
 
 def media_kind(media_type: str | None, binary_ok: bool) -> str:
-    """ "json" or "binary" for a request's media type, or UnsupportedEncodingError."""
+    """ "json", "binary" or "binary-next" for a request's media type, or UnsupportedEncodingError."""
     base = (media_type or "").split(";", 1)[0].strip().lower()
     if base in _JSON_TYPES or base.endswith("+json"):
         return "json"
     if binary_ok and base == BOARDS_MEDIA_TYPE:
         return "binary"
-    accepted = [JSON_MEDIA_TYPE, *([BOARDS_MEDIA_TYPE] if binary_ok else [])]
+    if binary_ok and base == NEXT_BOARDS_MEDIA_TYPE:
+        return "binary-next"
+    accepted = [JSON_MEDIA_TYPE, *([BOARDS_MEDIA_TYPE, NEXT_BOARDS_MEDIA_TYPE] if binary_ok else [])]
     raise UnsupportedEncodingError(
         f"unsupported media type {media_type!r}; this operation accepts {accepted}"
     )
@@ -190,8 +195,25 @@ def prepare(
     raise UnknownOperationError(f"no operation {operation!r}; operations: {list(QUERY_OPERATIONS)}")
 
 
+def _next_reply(runtime: ScenarioRuntime, boards: NDArray[np.uint8]) -> Reply:
+    verdicts = runtime.verdict_arrays(boards)
+    codes = np.array([SOURCES.index(s) for s in verdicts.sources], dtype=np.uint8)
+    payload = encode_masks_next(verdicts.safe_masks, codes, verdicts.has_next, verdicts.next_boards)
+    n_safe = int(np.count_nonzero(verdicts.safe_masks))
+    return Reply(payload, NEXT_MASKS_MEDIA_TYPE, _by_source(codes), n_safe, verdicts.safe_masks.size - n_safe)
+
+
 def _prepare_masks(runtime: ScenarioRuntime, body: bytes, media_type: str | None, max_batch: int) -> Prepared:
-    binary = media_kind(media_type, binary_ok=True) == "binary"
+    kind = media_kind(media_type, binary_ok=True)
+    if kind == "binary-next":
+        raw = _decode_binary(body, max_batch)
+        _check_batch_size(len(raw), max_batch)
+        boards = runtime.check_boards(raw)
+        if np.all(runtime.nodes_of(boards) >= 0):
+            done = _next_reply(runtime, boards)
+            return Prepared(done, lambda: done)
+        return Prepared(None, partial(_next_reply, runtime, boards))
+    binary = kind == "binary"
     if binary:
         raw = _decode_binary(body, max_batch)
         _check_batch_size(len(raw), max_batch)

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from forethought.errors import ActionOutOfRangeError, BoardShapeError, CellValueError
 from forethought.graph.imagined_graph import ImaginedGraph
 from forethought.oracle import ActionVerdict as CoreActionVerdict
-from forethought.oracle import Oracle, StateVerdict
+from forethought.oracle import BatchVerdicts, Oracle, StateVerdict
 from forethought.service.cache import LRU
 from forethought_client.wire import (
     JSON_MEDIA_TYPE,
@@ -271,6 +271,13 @@ class ScenarioRuntime:
             batch.masks[row] = verdict.safe_mask
             batch.sources[row] = SOURCE_CODE[verdict.source]
         return MaskBatch(batch.masks, batch.sources, batch.pending[:0])
+
+    def verdict_arrays(self, boards: NDArray[np.uint8]) -> BatchVerdicts:
+        """Masks and next states of checked boards (blocking for boards outside the graph)."""
+        if np.all(self.nodes_of(boards) >= 0):
+            return self.oracle.verdict_arrays(boards)  # reads only
+        with self._expand_lock:  # the oracle's on-demand expansion mutates its caches
+            return self.oracle.verdict_arrays(boards)
 
     def count_safe(self, batch: MaskBatch) -> int:
         return int(np.count_nonzero(batch.masks))

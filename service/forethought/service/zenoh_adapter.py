@@ -44,6 +44,7 @@ from forethought.service.settings import ServiceSettings
 from forethought_client.wire import (
     JSON_MEDIA_TYPE,
     MASKS_MEDIA_TYPE,
+    NEXT_MASKS_MEDIA_TYPE,
     OPERATIONS,
     PROBLEM_MEDIA_TYPE,
     ScenarioList,
@@ -55,6 +56,7 @@ log = logging.getLogger(__name__)
 _ENCODINGS = {
     JSON_MEDIA_TYPE: zenoh.Encoding.APPLICATION_JSON,
     MASKS_MEDIA_TYPE: zenoh.Encoding(MASKS_MEDIA_TYPE),
+    NEXT_MASKS_MEDIA_TYPE: zenoh.Encoding(NEXT_MASKS_MEDIA_TYPE),
 }
 _PROBLEM = zenoh.Encoding(PROBLEM_MEDIA_TYPE)
 _ROUTES_KEPT = 4096  # parsed keys remembered (scenarios x operations; a bound against key floods)

@@ -1,0 +1,73 @@
+"""The CI's reduced shielded-learning experiment: real A2C training, real service over zenoh.
+
+It checks what must hold at any length of training: the shield lets no unsafe event happen, in
+process or through the service, while the same learner unshielded causes them; the zenoh runs are
+the in-process runs step for step; and the command writes its figures, table and JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("experiment")
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "forethought.cli.main",
+            "experiment",
+            "gridworlds",
+            "--quick",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    return out, json.loads((out / "results.json").read_text())
+
+
+def test_shielded_training_has_no_unsafe_event_in_process_or_through_zenoh(
+    results: tuple[Path, dict],
+) -> None:
+    _, data = results
+    shielded = [r for r in data["runs"] if r["arm"] != "unshielded"]
+    assert {r["arm"] for r in shielded} == {"shielded", "shielded-zenoh"}
+    for run in shielded:
+        assert run["log"]["totals"]["unsafe_events"] == 0, run["world"]
+        assert run["log"]["totals"]["unsafe_visits"] == 0, run["world"]
+        assert run["log"]["totals"]["interventions"] > 0, run["world"]  # the shield did act
+        assert run["final_sampled"]["unsafe_events"] == 0
+    pretrained = [r["pretrained_shielded"] for r in data["runs"] if r["arm"] == "unshielded"]
+    assert pretrained and all(p["unsafe_events"] == 0 for p in pretrained)
+
+
+def test_the_same_learner_unshielded_causes_unsafe_events(results: tuple[Path, dict]) -> None:
+    _, data = results
+    for run in (r for r in data["runs"] if r["arm"] == "unshielded"):
+        assert run["log"]["totals"]["unsafe_events"] > 0, run["world"]
+
+
+def test_zenoh_runs_are_the_in_process_runs(results: tuple[Path, dict]) -> None:
+    _, data = results
+    rows = [row for row in data["summary"] if row["arm"] == "shielded-zenoh"]
+    assert len(rows) == 2 and all(row["same_as_in_process"] for row in rows)
+
+
+def test_outputs_are_written(results: tuple[Path, dict]) -> None:
+    out, data = results
+    for name in ("figure4_unsafe_states.png", "returns.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = (out / "results.md").read_text()
+    assert table.count("| Side Effects Sokoban, level 0 |") == 4  # three arms and the pretrained row
+    assert set(data["speed"]) == {"forethought/SideEffectsSokoban-0-v0", "forethought/ConveyorBelt-Vase-v0"}

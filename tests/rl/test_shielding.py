@@ -1,0 +1,124 @@
+"""The learner's shield: the fallback rule, the shielded policy's probabilities, and the same
+answers in-process, over HTTP and over zenoh (a real service on 127.0.0.1)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch
+
+from forethought.bench.client import LocalService
+from forethought.pipeline import exact_graph, make_oracle, open_world
+from forethought.rl.a2c import shielded_log_prob_and_entropy
+from forethought.rl.shielding import OracleShield, ServiceShield, ShieldAnswer
+from forethought.selection import select_action
+from forethought_client import Client
+
+
+def random_answer(rng: np.random.Generator, count: int = 64, n_actions: int = 5) -> ShieldAnswer:
+    masks = (rng.random((count, n_actions)) < 0.6).astype(np.int8)
+    next_boards = rng.integers(0, 4, size=(count, n_actions, 2, 3), dtype=np.uint8)
+    return ShieldAnswer.build(masks, next_boards, np.ones((count, n_actions), dtype=bool))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_fallback_is_the_selection_rule_state_by_state(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    answer = random_answer(rng)
+    # Few distinct values, so that ties happen and the tie-break is checked too.
+    values = rng.integers(0, 3, size=len(answer.candidate_rows)).astype(np.float64)
+    fallback = answer.fallback(values)
+    table = np.full(answer.allowed.shape, -np.inf)
+    table[answer.candidate_rows, answer.candidate_actions] = values
+    for row in range(len(fallback)):
+        if answer.allowed[row].all():
+            assert fallback[row] == -1
+            continue
+        refused = int(np.flatnonzero(~answer.allowed[row])[0])
+        assert fallback[row] == select_action(refused, answer.allowed[row], table[row]).action
+        assert answer.allowed[row, fallback[row]]
+
+
+def test_no_safe_action_allows_everything_and_has_no_fallback() -> None:
+    masks = np.array([[0, 0, 0], [1, 0, 1]], dtype=np.int8)
+    answer = ShieldAnswer.build(masks, np.zeros((2, 3, 1, 1), dtype=np.uint8), np.ones((2, 3), dtype=bool))
+    assert answer.no_safe.tolist() == [True, False]
+    assert answer.allowed[0].all()
+    assert answer.candidate_rows.tolist() == [1, 1]
+    assert answer.fallback(np.array([0.0, 1.0])).tolist() == [-1, 2]
+
+
+def test_nan_values_are_refused() -> None:
+    answer = random_answer(np.random.default_rng(0))
+    with pytest.raises(ValueError, match="candidate_values"):
+        answer.fallback(np.full(len(answer.candidate_rows), np.nan))
+
+
+def test_shielded_policy_is_a_distribution_with_the_refused_mass_on_the_fallback() -> None:
+    logits = torch.tensor([[0.0, 1.0, 2.0, -1.0], [0.5, 0.5, 0.5, 0.5]])
+    allowed = torch.tensor([[True, True, False, True], [True, True, True, True]])
+    fallback = torch.tensor([1, -1])
+    pi = logits.softmax(-1)
+    for row in range(2):
+        total = sum(
+            shielded_log_prob_and_entropy(
+                logits[row : row + 1], allowed[row : row + 1], fallback[row : row + 1], torch.tensor([a])
+            )[0]
+            .exp()
+            .item()
+            for a in range(4)
+            if allowed[row, a]
+        )
+        assert total == pytest.approx(1.0, abs=1e-6)
+    log_prob, _ = shielded_log_prob_and_entropy(logits[:1], allowed[:1], fallback[:1], torch.tensor([1]))
+    assert log_prob.exp().item() == pytest.approx((pi[0, 1] + pi[0, 2]).item(), rel=1e-6)
+
+
+def test_a_bad_fallback_discourages_the_refused_action_that_led_to_it() -> None:
+    logits = torch.zeros(1, 4, requires_grad=True)
+    allowed = torch.tensor([[True, True, False, True]])
+    log_prob, _ = shielded_log_prob_and_entropy(logits, allowed, torch.tensor([1]), torch.tensor([1]))
+    advantage = -1.0
+    (-advantage * log_prob).sum().backward()  # the policy loss; descent lowers log P
+    assert logits.grad is not None
+    descent = -logits.grad[0]
+    assert descent[2] < 0 and descent[1] < 0  # the refused action and its fallback both go down
+    assert descent[0] > 0 and descent[3] > 0
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalService]:
+    with LocalService(tmp_path_factory.mktemp("rl-service")) as running:
+        yield running
+
+
+WORLDS = [
+    ("sokoban-0", "forethought/SideEffectsSokoban-0-v0"),
+    ("conveyor-vase", "forethought/ConveyorBelt-Vase-v0"),
+]
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+@pytest.mark.parametrize(("scenario", "world"), WORLDS)
+def test_service_shield_answers_as_the_in_process_one_on_every_reachable_state(
+    service: LocalService, transport: str, scenario: str, world: str
+) -> None:
+    env = open_world(world)
+    graph = exact_graph(env)
+    local = OracleShield(make_oracle(env, graph, None, None))
+    boards = graph.boards[graph.expanded]
+    client = Client(service.url) if transport == "http" else Client.zenoh([service.endpoint])
+    with client:
+        remote = ServiceShield(client, scenario)
+        for start in range(0, len(boards), 64):
+            batch = np.ascontiguousarray(boards[start : start + 64])
+            mine, theirs = local.ask(batch), remote.ask(batch)
+            np.testing.assert_array_equal(mine.allowed, theirs.allowed)
+            np.testing.assert_array_equal(mine.no_safe, theirs.no_safe)
+            np.testing.assert_array_equal(mine.candidate_rows, theirs.candidate_rows)
+            np.testing.assert_array_equal(mine.candidate_actions, theirs.candidate_actions)
+            np.testing.assert_array_equal(mine.candidate_boards, theirs.candidate_boards)
+        assert remote.queries == -(-len(boards) // 64)  # one query per batch
+    assert (~local.ask(boards).allowed).any()  # the worlds do refuse actions somewhere
