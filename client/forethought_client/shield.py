@@ -117,11 +117,15 @@ class Verdicts:
         safe_mask: (A,) int8, 1 where the action is safe.
         source: where the verdicts come from (``graph``, ``expanded``, ``unknown``).
         actions: the full per-action verdicts (next boards included), or None for a mask-only answer.
+        next_states: (A, H, W) the imagined next boards of a binary answer that carries them.
+        has_next: (A,) bool, which of ``next_states`` exist.
     """
 
     safe_mask: NDArray[np.int8]
     source: str
     actions: Sequence[ActionVerdict] | None = None
+    next_states: NDArray[np.uint8] | None = None
+    has_next: NDArray[np.bool_] | None = None
 
     @classmethod
     def of(cls, answer: SafeActionsResponse) -> Verdicts:
@@ -129,6 +133,9 @@ class Verdicts:
 
     def next_boards(self, actions: NDArray[np.intp]) -> tuple[NDArray[np.uint8], NDArray[np.intp]]:
         """The imagined next boards (k, H, W) of those ``actions`` that have one, and which they are."""
+        if self.next_states is not None and self.has_next is not None:
+            kept_array = np.asarray([int(a) for a in actions if self.has_next[int(a)]], dtype=np.intp)
+            return self.next_states[kept_array], kept_array
         if self.actions is None:
             raise InvalidInputError("actions", "full verdicts (ask with a value function)", None)
         kept = [int(a) for a in actions if self.actions[int(a)].next_board is not None]
@@ -206,8 +213,8 @@ class Shield:
         client: a :class:`~forethought_client.client.Client` (HTTP or zenoh).
         scenario: the scenario's name, e.g. ``"sokoban-0"``.
         value_fn: V over next states (see :data:`ValueFunction`); None: the lowest-numbered safe
-            action replaces an unsafe one. With a V, batches ask for full verdicts (JSON) instead
-            of the binary masks.
+            action replaces an unsafe one. With a V, batches ask for the binary masks with each
+            action's next state (``safe_masks(..., with_next=True)``).
         fallback: what to do when no action is safe (default: raise NoSafeActionError).
         on_failure: what to do when the service fails (default: fail closed, raise).
     """
@@ -260,7 +267,7 @@ class Shield:
     def ask_batch(
         self, boards: ArrayLike, active: ArrayLike | None = None
     ) -> list[Verdicts | None] | ClientError:
-        """The verdicts on boards (B, H, W) in one query: binary masks, or full verdicts with a V.
+        """The verdicts on boards (B, H, W) in one binary query (with the next states, given a V).
 
         Args:
             boards: the states.
@@ -273,20 +280,23 @@ class Shield:
             return answers
         self.stats.queries += 1
         try:
-            if self.value_fn is None:
-                masks = self.client.safe_masks(self.scenario, checked[index])
-                for i, mask, source in zip(index, masks.safe_masks, masks.sources, strict=True):
-                    answers[int(i)] = Verdicts(mask, source)
-                return answers
-            batch = self.client.safe_actions_batch(self.scenario, checked[index])
+            with_next = self.value_fn is not None
+            masks = self.client.safe_masks(self.scenario, checked[index], with_next=with_next)
         except ClientError as error:
             if not counts_as_outage(error):
                 raise
             return error
-        if batch.states is None or len(batch.states) != len(index):
-            return ProtocolError(f"a full batch answer without one state per board ({len(index)})")
-        for i, state in zip(index, batch.states, strict=True):
-            answers[int(i)] = Verdicts.of(state)
+        next_boards, has_next = masks.next_boards, masks.has_next
+        if with_next and (next_boards is None or has_next is None):
+            return ProtocolError("a mask batch without the next states it was asked for")
+        for row, i in enumerate(index):
+            answers[int(i)] = Verdicts(
+                masks.safe_masks[row],
+                masks.sources[row],
+                None,
+                None if next_boards is None else next_boards[row],
+                None if has_next is None else has_next[row],
+            )
         return answers
 
     # -- choosing --------------------------------------------------------------------------------

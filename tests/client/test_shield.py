@@ -24,6 +24,7 @@ from forethought_client import (
     Shield,
     shield_policy,
 )
+from forethought_client.wire import NEXT_BOARDS_MEDIA_TYPE
 
 from . import toy
 from .toy import WIDTH, answer, board_at, position_of
@@ -159,11 +160,11 @@ def test_a_batch_asks_once_binary_without_v_and_skips_inactive_copies() -> None:
     assert batch.safe_masks.tolist() == [[1, 0, 1], [1, 1, 1], [0, 0, 0]]
 
 
-def test_a_batch_with_v_asks_for_full_verdicts_once() -> None:
+def test_a_batch_with_v_asks_once_for_binary_masks_with_next_states() -> None:
     switch = Switch()
     shield = shield_of(switch, value_fn=lambda boards: [position_of(b) for b in boards])
     batch = shield.decide_batch(np.stack([board_at(3), board_at(3)]), [1, 0])
-    assert len(switch.requests) == 1 and switch.requests[0].media_type == "application/json"
+    assert len(switch.requests) == 1 and switch.requests[0].media_type == NEXT_BOARDS_MEDIA_TYPE
     assert batch.actions.tolist() == [2, 0]
 
 

@@ -17,9 +17,12 @@ from forethought_client import MockTransport, Request, Response
 from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
     MASKS_MEDIA_TYPE,
+    NEXT_BOARDS_MEDIA_TYPE,
+    NEXT_MASKS_MEDIA_TYPE,
     SOURCES,
     decode_boards,
     encode_masks,
+    encode_masks_next,
 )
 
 WIDTH, FLOOR, AGENT = 5, 1, 2
@@ -95,6 +98,15 @@ def answer(request: Request) -> Response:
         masks = np.array([safe_mask(b) for b in boards], dtype=np.int8)
         body = encode_masks(masks, np.full(len(boards), SOURCES.index("graph")))
         return Response(True, body, MASKS_MEDIA_TYPE, 200)
+    if request.operation == "safe-actions/batch" and request.media_type == NEXT_BOARDS_MEDIA_TYPE:
+        boards = decode_boards(request.body)
+        masks = np.array([safe_mask(b) for b in boards], dtype=np.int8)
+        next_boards = np.array(
+            [[board_at(next_position(position_of(b), a)) for a in range(3)] for b in boards], dtype=np.uint8
+        )
+        has_next = np.ones(masks.shape, dtype=bool)
+        body = encode_masks_next(masks, np.full(len(boards), SOURCES.index("graph")), has_next, next_boards)
+        return Response(True, body, NEXT_MASKS_MEDIA_TYPE, 200)
     if request.operation == "safe-actions/batch":
         boards = [np.asarray(b) for b in json.loads(request.body)["boards"]]
         states = [_verdicts(b) for b in boards]
