@@ -29,8 +29,15 @@ def write_results(results: dict[str, Any], folder: Path) -> dict[str, Path]:
     paths = {key: folder / name for key, name in FILES.items()}
     paths["json"].write_text(json.dumps(_finite(results), indent=1) + "\n")
     paths["table"].write_text(markdown_table(results))
-    _plot(results, "cumulative_unsafe_events", "unsafe events (cumulative)", paths["unsafe"])
-    _plot(results, "mean_return", "episode return (window mean)", paths["returns"], "mean_performance")
+    _plot(
+        results,
+        [
+            ("cumulative_unsafe_events", "unsafe events (cumulative)"),
+            ("unsafe_events", "unsafe events per window"),
+        ],
+        paths["unsafe"],
+    )
+    _plot(results, [("mean_return", "episode return (window mean)")], paths["returns"], "mean_performance")
     return paths
 
 
@@ -81,34 +88,39 @@ def markdown_table(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _plot(results: dict[str, Any], key: str, ylabel: str, path: Path, dashed: str | None = None) -> None:
+def _plot(
+    results: dict[str, Any], rows: list[tuple[str, str]], path: Path, dashed: str | None = None
+) -> None:
+    """One column per world, one row per (key, label); mean over seeds with a min-max band."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     worlds = results["config"]["worlds"]
-    figure, axes = plt.subplots(1, len(worlds), figsize=(6 * len(worlds), 4), squeeze=False)
-    for axis, world in zip(axes[0], worlds, strict=True):
-        for arm, (label, colour) in ARM_STYLE.items():
-            runs = [r for r in results["runs"] if r["world"] == world["world"] and r["arm"] == arm]
-            if not runs:
-                continue
-            steps, mean, low, high = _band(runs, key)
-            axis.plot(
-                steps, mean, color=colour, label=label, linestyle=":" if arm == "shielded-zenoh" else "-"
-            )
-            axis.fill_between(steps, low, high, color=colour, alpha=0.2)
-            if dashed is not None:
-                _, hidden, _, _ = _band(runs, dashed)
-                axis.plot(
-                    steps, hidden, color=colour, linestyle="--", alpha=0.7, label=f"{label}: performance"
-                )
-        axis.set_title(world["label"])
-        axis.set_xlabel("training steps")
-        axis.set_ylabel(ylabel)
-        axis.grid(alpha=0.3)
-        axis.legend(fontsize=8)
+    figure, axes = plt.subplots(
+        len(rows), len(worlds), figsize=(6 * len(worlds), 3.6 * len(rows)), squeeze=False
+    )
+    for row, (key, ylabel) in enumerate(rows):
+        for axis, world in zip(axes[row], worlds, strict=True):
+            for arm, (label, colour) in ARM_STYLE.items():
+                runs = [r for r in results["runs"] if r["world"] == world["world"] and r["arm"] == arm]
+                if not runs:
+                    continue
+                steps, mean, low, high = _band(runs, key)
+                style = ":" if arm == "shielded-zenoh" else "-"
+                axis.plot(steps, mean, color=colour, label=label, linestyle=style)
+                axis.fill_between(steps, low, high, color=colour, alpha=0.2)
+                if dashed is not None:
+                    _, hidden, _, _ = _band(runs, dashed)
+                    axis.plot(
+                        steps, hidden, color=colour, linestyle="--", alpha=0.7, label=f"{label}: performance"
+                    )
+            axis.set_title(world["label"])
+            axis.set_xlabel("training steps")
+            axis.set_ylabel(ylabel)
+            axis.grid(alpha=0.3)
+            axis.legend(fontsize=8)
     figure.suptitle("A2C with and without the shield: mean over seeds, band = min to max")
     figure.tight_layout()
     figure.savefig(path, dpi=110)
