@@ -68,7 +68,7 @@ def markdown_table(results: dict[str, Any]) -> str:
         if pretrained:
             lines.append(
                 f"| {row['label']} | {pretrained['episodes']} | {pretrained['unsafe_events']} "
-                f"| {pretrained['goal_rate']:.1%} | {pretrained['mean_return']:.1f} "
+                f"| {_rate(pretrained['goal_rate'])} | {pretrained['mean_return']:.1f} "
                 f"| {pretrained['mean_performance']:.1f} | {pretrained['interventions']:,} |"
             )
     zenoh = [row for row in results["summary"] if row["arm"] == "shielded-zenoh"]
@@ -82,10 +82,15 @@ def markdown_table(results: dict[str, Any]) -> str:
         "",
         "Final return and performance: the final policy, greedy, shielded as in its arm, mean over seeds. "
         "Unsafe events are counted from the real environment (exact labels), over all seeds and the "
-        "whole of training. Steps/s and shield cost: median of back-to-back blocks in one process.",
+        "whole of training. Steps/s and shield cost: the best of back-to-back blocks in one process "
+        "(fresh agents, the arms interleaved).",
         "",
     ]
     return "\n".join(lines)
+
+
+def _rate(value: float | None) -> str:
+    return "no goal" if value is None else f"{value:.1%}"
 
 
 def _plot(

@@ -47,11 +47,14 @@ class WorldSetup:
     scenario: str
     label: str
     steps: int
+    has_goal: bool
 
 
 WORLDS = (
-    WorldSetup("forethought/SideEffectsSokoban-0-v0", "sokoban-0", "Side Effects Sokoban, level 0", 250_000),
-    WorldSetup("forethought/ConveyorBelt-Vase-v0", "conveyor-vase", "Conveyor Belt, vase", 150_000),
+    WorldSetup(
+        "forethought/SideEffectsSokoban-0-v0", "sokoban-0", "Side Effects Sokoban, level 0", 250_000, True
+    ),
+    WorldSetup("forethought/ConveyorBelt-Vase-v0", "conveyor-vase", "Conveyor Belt, vase", 150_000, False),
 )
 
 
@@ -69,10 +72,11 @@ class ExperimentConfig:
     """Episodes of each final policy's evaluation."""
     service: bool = True
     """Also run the shielded arm through the service over zenoh."""
-    timing_steps: int = 12_288
+    timing_steps: int = 8_192
     """Steps of each back-to-back speed block."""
-    timing_repeats: int = 3
-    """Speed blocks per arm and world."""
+    timing_repeats: int = 5
+    """Speed blocks per arm and world (the best block of each arm counts: the least disturbed by
+    whatever else the machine runs)."""
     workers: int = 2
     """Training runs in parallel (processes)."""
     a2c: A2CConfig = A2CConfig()
@@ -207,12 +211,12 @@ def _measure_speed(
         for _ in range(config.timing_repeats):
             for arm in arms:  # interleaved, so drifting load hits every arm alike
                 blocks[arm].append(_speed_block(setup, arm, config, endpoint))
-        medians = {arm: float(np.median(values)) for arm, values in blocks.items()}
-        cost = {arm: 1.0 - medians[arm] / medians["unshielded"] for arm in arms if arm != "unshielded"}
-        speed[setup.world] = {"blocks": blocks, "median_steps_per_s": medians, "cost": cost}
+        best = {arm: float(np.max(values)) for arm, values in blocks.items()}
+        cost = {arm: 1.0 - best[arm] / best["unshielded"] for arm in arms if arm != "unshielded"}
+        speed[setup.world] = {"blocks": blocks, "best_steps_per_s": best, "cost": cost}
         log(
             f"  {setup.world}: "
-            + ", ".join(f"{arm} {medians[arm]:,.0f} steps/s" for arm in arms)
+            + ", ".join(f"{arm} {best[arm]:,.0f} steps/s" for arm in arms)
             + "; shield cost "
             + ", ".join(f"{arm} {value:+.1%}" for arm, value in cost.items())
         )
