@@ -41,6 +41,31 @@ def test_batch_masks_equal_single_answers(full: Oracle) -> None:
         assert full.safe_actions(board).safe_mask.tolist() == mask.tolist()
 
 
+def test_verdict_arrays_equal_single_answers_in_and_outside_the_graph(full: Oracle) -> None:
+    env = open_world(SOKOBAN)
+    dynamics = ExactDynamics(env)
+    shallow = build_graph(env.start_board, dynamics, 4, BuildConfig(max_depth=2, exact=True))
+    oracle = Oracle(
+        description=env.description,
+        graph=shallow,
+        baselines=[env.default_baseline()],
+        named=env.predicates(),
+        stripping=stripping_of(env),
+        dynamics=dynamics,
+        validity=env.valid_transitions,
+    )
+    boards = full.graph.boards[full.graph.expanded]
+    batch = oracle.verdict_arrays(boards)
+    assert set(batch.sources) == {"graph", "expanded"}
+    for i, board in enumerate(boards):
+        single = oracle.safe_actions(board)
+        assert batch.safe_masks[i].tolist() == single.safe_mask.tolist()
+        for verdict in single.actions:
+            assert batch.has_next[i, verdict.action] == (verdict.next_board is not None)
+            expected = verdict.next_board if verdict.next_board is not None else np.zeros_like(board)
+            np.testing.assert_array_equal(batch.next_boards[i, verdict.action], expected)
+
+
 def test_a_state_outside_the_graph_is_expanded_on_demand_and_cached() -> None:
     env = open_world(SOKOBAN)
     dynamics = ExactDynamics(env)
@@ -95,3 +120,17 @@ def test_bad_actions_are_typed_errors(full: Oracle, action: object) -> None:
     env = open_world(SOKOBAN)
     with pytest.raises(ActionOutOfRangeError, match=r"action: expected an int in \[0, 3\]"):
         full.is_safe(env.start_board, action)
+
+
+def test_bad_batches_name_the_offending_board(full: Oracle) -> None:
+    env = open_world(SOKOBAN)
+    boards = np.stack([env.start_board] * 4).astype(np.int64)
+    boards[2, 1, 1] = 9
+    with pytest.raises(CellValueError) as caught:
+        full.safe_mask_batch(boards)
+    assert caught.value.field == "boards.2" and caught.value.received == [9]
+    with pytest.raises(BoardShapeError) as shape:
+        full.verdict_arrays(np.zeros((3, 6, 5), dtype=np.uint8))
+    assert shape.value.field == "boards.0"
+    with pytest.raises(BoardShapeError):
+        full.verdict_arrays(env.start_board)  # one board, not a batch
