@@ -45,15 +45,17 @@ def markdown_table(results: dict[str, Any]) -> str:
     """The results table the README shows."""
     lines = [
         "| world | arm | seeds | steps | final return | final performance | unsafe events (total) "
-        "| interventions | steps/s | shield cost |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| interventions | steps/s | shield cost (wall) | steps per CPU s | shield cost (CPU) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in results["summary"]:
         cost = "" if row["arm"] == "unshielded" else f"{row['shield_cost']:+.1%}"
+        cpu_cost = "" if row["arm"] == "unshielded" else f"{row['shield_cpu_cost']:+.1%}"
         lines.append(
             f"| {row['label']} | {ARM_STYLE[row['arm']][0]} | {row['seeds']} | {row['steps']:,.0f} "
             f"| {row['final_return']:.1f} | {row['final_performance']:.1f} | {row['unsafe_events']:,} "
-            f"| {row['interventions']:,} | {row['steps_per_s']:,.0f} | {cost} |"
+            f"| {row['interventions']:,} | {row['steps_per_s']:,.0f} | {cost} "
+            f"| {row['steps_per_cpu_s']:,.0f} | {cpu_cost} |"
         )
     lines += [
         "",
@@ -83,7 +85,8 @@ def markdown_table(results: dict[str, Any]) -> str:
         "Final return and performance: the final policy, greedy, shielded as in its arm, mean over seeds. "
         "Unsafe events are counted from the real environment (exact labels), over all seeds and the "
         "whole of training. Steps/s and shield cost: the best of back-to-back blocks in one process "
-        "(fresh agents, the arms interleaved).",
+        "(fresh agents, the arms interleaved); per CPU second: the learner's CPU time, plus the "
+        "service's for the zenoh arm (what the shield costs, whatever else the machine runs).",
         "",
     ]
     return "\n".join(lines)

@@ -149,13 +149,30 @@ def run_one(
     return result
 
 
-def _speed_block(setup: WorldSetup, arm: Arm, config: ExperimentConfig, endpoint: str | None) -> float:
+def _speed_block(
+    setup: WorldSetup, arm: Arm, config: ExperimentConfig, endpoint: str | None, service_pid: int | None
+) -> tuple[float, float]:
+    """One block: (wall-clock steps/s, steps per CPU second of the learner and, for the zenoh arm,
+    of the service too). CPU time is what the shield costs; it hardly moves with other load."""
     make_env, _, safety = _world(setup.world)
     a2c = replace(config.a2c, total_steps=config.timing_steps, log_every=config.timing_steps * 2)
-    _, log = train_a2c(
-        make_env, a2c, safety=safety, shield=_shield(arm, setup.world, setup.scenario, endpoint)
-    )
-    return float(log.totals["steps_per_s"])
+    shield = _shield(arm, setup.world, setup.scenario, endpoint)
+    counted = service_pid if arm == "shielded-zenoh" else None
+    cpu_before = time.process_time() + _cpu_seconds(counted)
+    _, log = train_a2c(make_env, a2c, safety=safety, shield=shield)
+    cpu = time.process_time() + _cpu_seconds(counted) - cpu_before
+    return float(log.totals["steps_per_s"]), float(log.totals["steps"] / cpu)
+
+
+def _cpu_seconds(pid: int | None) -> float:
+    """User + system CPU seconds of process ``pid`` so far (0 for None, or off Linux)."""
+    if pid is None:
+        return 0.0
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 # -- the whole experiment --------------------------------------------------------------------------
@@ -185,7 +202,7 @@ def run_experiment(config: ExperimentConfig, log: Log = print) -> dict[str, Any]
                     f"{totals['steps_per_s']:,.0f} steps/s"
                 )
         log("speed, back to back in one process:")
-        speed = _measure_speed(config, arms, endpoint, log)
+        speed = _measure_speed(config, arms, endpoint, service[0].popen.pid if service else None, log)
     finally:
         if service is not None:
             service[0].stop()
@@ -203,22 +220,38 @@ def _quiet_worker() -> None:
 
 
 def _measure_speed(
-    config: ExperimentConfig, arms: list[Arm], endpoint: str | None, log: Log
+    config: ExperimentConfig, arms: list[Arm], endpoint: str | None, service_pid: int | None, log: Log
 ) -> dict[str, dict[str, Any]]:
+    """Blocks of training, the arms interleaved so that drifting load hits each alike; per arm the
+    best block's wall-clock steps/s and the steps per CPU second, and the shield's cost in both."""
     speed: dict[str, dict[str, Any]] = {}
     for setup in WORLDS:
-        blocks: dict[str, list[float]] = {arm: [] for arm in arms}
+        wall: dict[str, list[float]] = {arm: [] for arm in arms}
+        cpu: dict[str, list[float]] = {arm: [] for arm in arms}
+        for arm in arms:  # warm-up, not counted: first forwards, allocations, the zenoh session
+            _speed_block(setup, arm, replace(config, timing_steps=1_024), endpoint, service_pid)
         for _ in range(config.timing_repeats):
-            for arm in arms:  # interleaved, so drifting load hits every arm alike
-                blocks[arm].append(_speed_block(setup, arm, config, endpoint))
-        best = {arm: float(np.max(values)) for arm, values in blocks.items()}
+            for arm in arms:
+                steps_per_s, steps_per_cpu_s = _speed_block(setup, arm, config, endpoint, service_pid)
+                wall[arm].append(steps_per_s)
+                cpu[arm].append(steps_per_cpu_s)
+        best = {arm: float(np.max(values)) for arm, values in wall.items()}
+        best_cpu = {arm: float(np.max(values)) for arm, values in cpu.items()}
         cost = {arm: 1.0 - best[arm] / best["unshielded"] for arm in arms if arm != "unshielded"}
-        speed[setup.world] = {"blocks": blocks, "best_steps_per_s": best, "cost": cost}
+        cpu_cost = {arm: 1.0 - best_cpu[arm] / best_cpu["unshielded"] for arm in arms if arm != "unshielded"}
+        speed[setup.world] = {
+            "wall_blocks": wall,
+            "cpu_blocks": cpu,
+            "best_steps_per_s": best,
+            "best_steps_per_cpu_s": best_cpu,
+            "cost": cost,
+            "cpu_cost": cpu_cost,
+        }
         log(
             f"  {setup.world}: "
-            + ", ".join(f"{arm} {best[arm]:,.0f} steps/s" for arm in arms)
+            + ", ".join(f"{arm} {best[arm]:,.0f} steps/s ({best_cpu[arm]:,.0f} per CPU s)" for arm in arms)
             + "; shield cost "
-            + ", ".join(f"{arm} {value:+.1%}" for arm, value in cost.items())
+            + ", ".join(f"{arm} {cost[arm]:+.1%} wall, {cpu_cost[arm]:+.1%} CPU" for arm in cost)
         )
     return speed
 
@@ -268,9 +301,13 @@ def summarize(runs: list[dict[str, Any]], speed: dict[str, dict[str, Any]]) -> l
                 "interventions": int(sum(t["interventions"] for t in totals)),
                 "no_safe_action": int(sum(t["no_safe"] for t in totals)),
                 "steps_per_s": float(
-                    speed.get(setup.world, {}).get("median_steps_per_s", {}).get(arm, np.nan)
+                    speed.get(setup.world, {}).get("best_steps_per_s", {}).get(arm, np.nan)
+                ),
+                "steps_per_cpu_s": float(
+                    speed.get(setup.world, {}).get("best_steps_per_cpu_s", {}).get(arm, np.nan)
                 ),
                 "shield_cost": float(speed.get(setup.world, {}).get("cost", {}).get(arm, 0.0)),
+                "shield_cpu_cost": float(speed.get(setup.world, {}).get("cpu_cost", {}).get(arm, 0.0)),
             }
             if arm == "unshielded":
                 pretrained = [r["pretrained_shielded"] for r in group]
