@@ -50,6 +50,13 @@ def test_no_safe_action_allows_everything_and_has_no_fallback() -> None:
     assert answer.fallback(np.array([0.0, 1.0])).tolist() == [-1, 2]
 
 
+def test_safe_actions_without_next_states_still_give_a_safe_fallback() -> None:
+    masks = np.array([[0, 1, 1]], dtype=np.int8)
+    answer = ShieldAnswer.build(masks, np.zeros((1, 3, 1, 1), dtype=np.uint8), np.zeros((1, 3), dtype=bool))
+    assert len(answer.candidate_rows) == 0
+    assert answer.fallback(np.zeros(0)).tolist() == [1]
+
+
 def test_nan_values_are_refused() -> None:
     answer = random_answer(np.random.default_rng(0))
     with pytest.raises(ValueError, match="candidate_values"):

@@ -77,7 +77,11 @@ class ShieldAnswer:
         values[self.candidate_rows, self.candidate_actions] = candidate_values
         chosen = np.argmax(values, axis=1).astype(np.int64)
         has_candidate = np.isfinite(values).any(axis=1)
-        return np.where(has_candidate, chosen, -1)
+        refusing = np.logical_not(self.allowed.all(axis=1))
+        # A refusing state whose safe actions came without next states (a malformed answer): the
+        # lowest-numbered safe action, as the rule does without values.
+        first_allowed = np.argmax(self.allowed, axis=1).astype(np.int64)
+        return np.where(has_candidate, chosen, np.where(refusing, first_allowed, -1))
 
 
 class VectorShield(Protocol):
