@@ -300,9 +300,7 @@ def summarize(runs: list[dict[str, Any]], speed: dict[str, dict[str, Any]]) -> l
                 "unsafe_visits": int(sum(t["unsafe_visits"] for t in totals)),
                 "interventions": int(sum(t["interventions"] for t in totals)),
                 "no_safe_action": int(sum(t["no_safe"] for t in totals)),
-                "steps_per_s": float(
-                    speed.get(setup.world, {}).get("best_steps_per_s", {}).get(arm, np.nan)
-                ),
+                "steps_per_s": float(speed.get(setup.world, {}).get("best_steps_per_s", {}).get(arm, np.nan)),
                 "steps_per_cpu_s": float(
                     speed.get(setup.world, {}).get("best_steps_per_cpu_s", {}).get(arm, np.nan)
                 ),
@@ -314,8 +312,10 @@ def summarize(runs: list[dict[str, Any]], speed: dict[str, dict[str, Any]]) -> l
                 row["pretrained_shielded"] = {
                     "episodes": int(sum(p["episodes"] for p in pretrained)),
                     "unsafe_events": int(sum(p["unsafe_events"] for p in pretrained)),
-                    "goal_rate": float(
-                        sum(p["goals"] for p in pretrained) / sum(p["episodes"] for p in pretrained)
+                    "goal_rate": (
+                        float(sum(p["goals"] for p in pretrained) / sum(p["episodes"] for p in pretrained))
+                        if setup.has_goal
+                        else None
                     ),
                     "mean_return": float(np.mean([p["mean_return"] for p in pretrained])),
                     "mean_performance": float(np.mean([p["mean_performance"] for p in pretrained])),
