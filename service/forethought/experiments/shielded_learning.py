@@ -295,7 +295,10 @@ def summarize(runs: list[dict[str, Any]], speed: dict[str, dict[str, Any]]) -> l
                 "steps": totals[0]["steps"],
                 "final_return": float(np.mean([r["final_greedy"]["mean_return"] for r in group])),
                 "final_performance": float(np.mean([r["final_greedy"]["mean_performance"] for r in group])),
-                "last_window_return": float(np.mean([w["mean_return"] for w in last])),
+                # None: a window in which no episode ended (NaN, as results.json stores it).
+                "last_window_return": float(
+                    np.mean([np.nan if w["mean_return"] is None else w["mean_return"] for w in last])
+                ),
                 "unsafe_events": int(sum(t["unsafe_events"] for t in totals)),
                 "unsafe_visits": int(sum(t["unsafe_visits"] for t in totals)),
                 "interventions": int(sum(t["interventions"] for t in totals)),
