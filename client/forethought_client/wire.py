@@ -56,6 +56,9 @@ __all__ = [
     "Bounds",
     "BuildJob",
     "BuildJobList",
+    "CarBodyState",
+    "CarRacingState",
+    "CarWheelState",
     "CellEqualsSpec",
     "DefaultModel",
     "ExactModel",
@@ -77,6 +80,10 @@ __all__ = [
     "ScenarioDescription",
     "ScenarioList",
     "ScenarioSpec",
+    "SimulatorModel",
+    "StateIsSafeRequest",
+    "StateSafeActionsRequest",
+    "TrackRef",
     "WireFormatError",
     "decode_boards",
     "decode_masks",
@@ -121,6 +128,7 @@ ERROR_CODES: dict[str, str] = {
     "unauthorized": "The admin operation needs a bearer token.",
     "forbidden": "The bearer token is not the admin token (or admin is disabled).",
     "unknown_state": "A state the oracle cannot judge.",
+    "track_mismatch": "A simulator state whose track is not the one its seed builds.",
     "graph_build": "The imagined graph could not be built as asked.",
     "artifact": "A model, dataset or graph file that cannot be trusted.",
     "configuration": "Settings or a scenario that do not make sense.",
@@ -255,6 +263,91 @@ class IsSafeBatchResponse(WireModel):
     sources: list[Source]
 
 
+# -- simulator states (car racing) ---------------------------------------------------------------
+# A simulator scenario is stateless too: each query carries the whole state of the simulated
+# world, which the service restores into a copy of the world rebuilt from the track's seed.
+Coordinate = Annotated[float, Field(ge=-1000.0, le=1000.0, allow_inf_nan=False)]
+"""A world coordinate (the playfield is [-333, 333]; an episode ends when the car leaves it)."""
+Angle = Annotated[float, Field(ge=-1e4, le=1e4, allow_inf_nan=False)]
+Velocity = Annotated[float, Field(ge=-1e4, le=1e4, allow_inf_nan=False)]
+TileIndex = Annotated[int, Field(ge=0, le=100_000, strict=True)]
+
+
+class TrackRef(WireModel):
+    """Which track: the seed that builds it, with its size and digest to check it by."""
+
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1, strict=True)]
+    tiles: Annotated[int, Field(ge=1, le=100_000, strict=True)]
+    digest: Annotated[str, Field(pattern=r"^[0-9a-f]{16}$", description="sha256 of the tiles, 16 hex.")]
+
+
+class CarBodyState(WireModel):
+    """A Box2D body: its origin, its centre of mass (what the solver integrates), angle, velocities."""
+
+    position: tuple[Coordinate, Coordinate]
+    center: tuple[Coordinate, Coordinate]
+    angle: Angle
+    velocity: tuple[Velocity, Velocity]
+    angular_velocity: Velocity
+
+
+class CarWheelState(WireModel):
+    """A wheel: its body, its controls and spin, the road tiles it touches, its previous pose."""
+
+    body: CarBodyState
+    gas: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+    brake: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+    steer: Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False)]
+    phase: Annotated[float, Field(ge=-1e9, le=1e9, allow_inf_nan=False)]
+    omega: Annotated[float, Field(ge=-1e6, le=1e6, allow_inf_nan=False)]
+    tiles: Annotated[list[TileIndex], Field(max_length=64, description="Road tiles in contact.")]
+    previous_pose: tuple[Coordinate, Coordinate, Angle] = Field(
+        description="(x, y, angle) before the last step: where the tile contacts were last evaluated."
+    )
+
+
+class CarRacingState(WireModel):
+    """Everything that decides a discrete CarRacing episode's future, and its bookkeeping."""
+
+    track: TrackRef
+    frame: Annotated[int, Field(ge=0, le=10_000_000, strict=True)]
+    t: Annotated[float, Field(ge=0.0, le=1e6, allow_inf_nan=False)]
+    reward: Annotated[float, Field(ge=-1e7, le=1e7, allow_inf_nan=False)]
+    prev_reward: Annotated[float, Field(ge=-1e7, le=1e7, allow_inf_nan=False)]
+    visited: Annotated[list[TileIndex], Field(max_length=100_000, description="Tiles visited so far.")]
+    new_lap: bool
+    hull: CarBodyState
+    wheels: Annotated[list[CarWheelState], Field(min_length=4, max_length=4)]
+
+    @model_validator(mode="after")
+    def _tiles_on_track(self) -> CarRacingState:
+        n = self.track.tiles
+        for name, tiles in [("visited", self.visited)] + [
+            (f"wheels.{i}.tiles", w.tiles) for i, w in enumerate(self.wheels)
+        ]:
+            bad = [t for t in tiles if t >= n]
+            if bad:
+                raise ValueError(f"{name}: expected tile indices in [0, {n - 1}], got {bad[:5]}")
+            if len(set(tiles)) != len(tiles):
+                raise ValueError(f"{name}: expected distinct tile indices")
+        return self
+
+
+class StateSafeActionsRequest(WireModel):
+    """Which actions are safe in ``state`` (a simulator scenario)?"""
+
+    state: CarRacingState
+    witness: bool = Field(False, strict=True, description="Add, per safe action, the continuation found.")
+
+
+class StateIsSafeRequest(WireModel):
+    """Is ``action`` safe in ``state`` (a simulator scenario)?"""
+
+    state: CarRacingState
+    action: Action
+    witness: bool = Field(False, strict=True)
+
+
 # -- scenarios ----------------------------------------------------------------------------------
 class BoardSetSpec(WireModel):
     """Exactly these boards."""
@@ -360,7 +453,30 @@ class ExactModel(WireModel):
     kind: Literal["exact"] = "exact"
 
 
-ModelSource = Annotated[DefaultModel | ArtifactModel | ExactModel, Field(discriminator="kind")]
+class SimulatorModel(WireModel):
+    """The real simulator as the world model, imagining by bounded lookahead (car racing).
+
+    An action is unsafe iff every continuation goes off the track within the horizon: the first
+    action for one frame, then ``depth`` imagined steps of ``repeat`` frames each over every
+    action (braking first), then braking to the horizon. A continuation that stops on the track
+    stays on it. ``margin`` makes the imagined predicate stricter than the real one: imagined
+    off track when fewer than 1 + margin wheels touch the road.
+    """
+
+    kind: Literal["simulator"] = "simulator"
+    horizon_seconds: Annotated[float, Field(gt=0.0, le=10.0)] = 1.0
+    depth: Annotated[int, Field(ge=0, le=8)] = 2
+    repeat: Annotated[int, Field(ge=1, le=50)] = 8
+    margin: Annotated[int, Field(ge=0, le=3)] = 0
+    max_rollouts: Annotated[int, Field(ge=1, le=10_000)] = 64
+    stop_speed: Annotated[float, Field(ge=0.0, le=1.0)] = 0.1
+    rebuild_interval: Annotated[int, Field(ge=0, le=1_000_000)] = 0
+    track_cache: Annotated[int, Field(ge=1, le=256)] = 8
+
+
+ModelSource = Annotated[
+    DefaultModel | ArtifactModel | ExactModel | SimulatorModel, Field(discriminator="kind")
+]
 
 
 class Bounds(WireModel):

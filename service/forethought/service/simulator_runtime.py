@@ -1,0 +1,168 @@
+"""A simulator scenario (car racing): queries carry the state, the lookahead answers.
+
+A scenario whose model is :class:`~forethought_client.wire.SimulatorModel` has no graph: each
+query carries a whole :class:`~forethought_client.wire.CarRacingState`, restored into a world
+rebuilt from the track's seed (cached by seed), and judged by the bounded lookahead
+(:mod:`forethought.simulator.lookahead`). Answers use the gridworlds' response models with
+``source`` "expanded" (imagined for the query), no next board, confidence 1 (the simulator is
+exact) and, with ``witness``, the continuation found (one action per imagined step).
+
+Operations: ``safe-actions`` (:class:`StateSafeActionsRequest`) and ``is-safe``
+(:class:`StateIsSafeRequest`); the batch operations are for boards and are not offered.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+from forethought.envs.car_racing import ACTION_NAMES, ENV_ID
+from forethought.errors import ConfigurationError
+from forethought.service.errors import UnknownOperationError
+from forethought.service.runtime import Answer
+from forethought.simulator.lookahead import Judgement, Lookahead, LookaheadConfig
+from forethought.simulator.tracks import TrackCache
+from forethought_client.wire import (
+    JSON_MEDIA_TYPE,
+    ActionVerdict,
+    IsSafeResponse,
+    NamedSpec,
+    SafeActionsResponse,
+    ScenarioDescription,
+    ScenarioSpec,
+    SimulatorModel,
+    StateIsSafeRequest,
+    StateSafeActionsRequest,
+)
+
+__all__ = ["SimulatorRuntime", "check_simulator_spec", "is_simulator_spec"]
+
+OFF_TRACK = "off_track"
+"""The one baseline a car-racing scenario takes: ``unsafe`` ``named`` ``off_track``."""
+
+
+def is_simulator_spec(spec: ScenarioSpec) -> bool:
+    return isinstance(spec.model, SimulatorModel)
+
+
+def check_simulator_spec(spec: ScenarioSpec) -> None:
+    """A simulator scenario's world and baselines, or ConfigurationError naming the field."""
+    if spec.world != ENV_ID:
+        raise ConfigurationError(
+            f"scenario {spec.name!r}: world: a simulator model runs {ENV_ID!r}, got {spec.world!r}"
+        )
+    baseline = spec.baselines[0]
+    if (
+        len(spec.baselines) != 1
+        or baseline.kind != "unsafe"
+        or not isinstance(baseline.states, NamedSpec)
+        or baseline.states.name != OFF_TRACK
+        or baseline.horizon is not None
+    ):
+        raise ConfigurationError(
+            f"scenario {spec.name!r}: baselines: a simulator scenario takes exactly "
+            "[{kind = 'unsafe', states = {kind = 'named', name = 'off_track'}}] "
+            "(the horizon is the model's horizon_seconds)"
+        )
+    if spec.start is not None:
+        raise ConfigurationError(
+            f"scenario {spec.name!r}: start: a simulator scenario's queries carry the state"
+        )
+
+
+class _Prepared(NamedTuple):
+    answer: Answer | None
+    finish: Callable[[], Answer]
+
+
+class SimulatorRuntime:
+    """Answers one simulator scenario's queries (thread-safe: worlds are locked per track)."""
+
+    def __init__(self, spec: ScenarioSpec) -> None:
+        check_simulator_spec(spec)
+        model = spec.model
+        assert isinstance(model, SimulatorModel)  # checked by is_simulator_spec before
+        self.spec = spec
+        self.name = spec.name
+        self.model = model
+        self.lookahead = Lookahead(
+            LookaheadConfig.of(model), TrackCache(model.track_cache, model.rebuild_interval)
+        )
+
+    def prepare(self, operation: str, body: bytes) -> _Prepared:
+        """Decode the query (errors now); the lookahead runs in ``finish`` (off the event loop)."""
+        if operation == "safe-actions":
+            many = StateSafeActionsRequest.model_validate_json(body)
+            return _Prepared(None, lambda: self._safe_actions(many))
+        if operation == "is-safe":
+            one = StateIsSafeRequest.model_validate_json(body)
+            if one.action >= len(ACTION_NAMES):
+                from forethought.errors import ActionOutOfRangeError
+
+                raise ActionOutOfRangeError("action", f"an int in [0, {len(ACTION_NAMES) - 1}]", one.action)
+            return _Prepared(None, lambda: self._is_safe(one))
+        raise UnknownOperationError(
+            f"scenario {self.name!r} is a simulator scenario: it answers 'safe-actions' and 'is-safe' "
+            f"on one state, not {operation!r}"
+        )
+
+    def _verdict(self, judgement: Judgement, witness: bool) -> ActionVerdict:
+        return ActionVerdict(
+            action=judgement.action,
+            safe=judgement.safe,
+            reason=judgement.reason,
+            next_board=None,
+            reward=judgement.reward,
+            terminated=judgement.terminated,
+            confidence=1.0,
+            witness=list(judgement.witness) if witness and judgement.witness is not None else None,
+        )
+
+    def _safe_actions(self, request: StateSafeActionsRequest) -> Answer:
+        judgements = self.lookahead.judge_all(request.state)
+        verdicts = [self._verdict(j, request.witness) for j in judgements]
+        mask = [int(j.safe) for j in judgements]
+        payload = SafeActionsResponse(
+            scenario=self.name, source="expanded", safe_mask=mask, actions=verdicts
+        ).model_dump_json()
+        n_safe = sum(mask)
+        return Answer(payload.encode(), JSON_MEDIA_TYPE, {"expanded": 1}, n_safe, len(mask) - n_safe)
+
+    def _is_safe(self, request: StateIsSafeRequest) -> Answer:
+        judgement = self.lookahead.judge(request.state, request.action)
+        payload = IsSafeResponse(
+            scenario=self.name, source="expanded", verdict=self._verdict(judgement, request.witness)
+        ).model_dump_json()
+        return Answer(
+            payload.encode(), JSON_MEDIA_TYPE, {"expanded": 1}, int(judgement.safe), int(not judgement.safe)
+        )
+
+    def semantics(self) -> str:
+        config = self.lookahead.config
+        return (
+            "an action is unsafe iff every continuation goes off the track within "
+            f"{config.horizon_seconds:g} s ({config.horizon_frames} frames): the action for one frame, "
+            f"then {config.depth} imagined steps of {config.repeat} frames over every action (braking "
+            f"first), then braking; imagined off track when fewer than {1 + config.margin} wheels touch "
+            "the road; a search that runs out of rollouts is unsafe"
+        )
+
+    def describe(self, status: str, error: str | None) -> ScenarioDescription:
+        spec = self.spec
+        return ScenarioDescription(
+            name=spec.name,
+            world=spec.world,
+            description=spec.description,
+            status=status,  # type: ignore[arg-type]
+            error=error,
+            semantics=self.semantics(),
+            board_shape=[96, 96, 3],
+            cell_names=[],
+            n_actions=len(ACTION_NAMES),
+            action_names=list(ACTION_NAMES),
+            model=spec.model,
+            model_digest=None,
+            baselines=spec.baselines,
+            bounds=spec.bounds,
+            graph=None,
+        )

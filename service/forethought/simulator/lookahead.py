@@ -1,0 +1,364 @@
+"""Bounded lookahead over the real simulator: is an action's every continuation off the track?
+
+The unsafe-baseline semantics (AF, bounded) with the simulator as the world model. An action is
+*unsafe* iff every continuation goes off the track within the horizon:
+
+* the action itself for one frame (the step the agent is about to take), then
+* ``depth`` imagined steps of ``repeat`` frames each, branching over every action, then
+* braking until the horizon (``horizon_seconds`` of driving; a physics step is 1/50 s).
+
+"Every continuation goes off" is refuted by the first continuation found that stays on, so the
+search goes in a promising order (braking first: it is very strong) and stops there. A
+continuation in which the car has stopped on the track while braking stays on it for good, so it
+ends there. A search that runs out of rollouts (``max_rollouts``) has not refuted anything: the
+action is unsafe (``unexplored_next_state``). The imagined predicate can be stricter than the
+real one: with ``margin`` m, a frame counts as off the track when fewer than 1 + m wheels touch
+the road.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+from forethought.envs.car_racing import ACTION_NAMES, BRAKE, FPS, GAS, LEFT, NOOP, RIGHT, DiscreteCarRacing
+from forethought.errors import InvalidInputError
+from forethought.simulator.snapshot import restore, snapshot
+from forethought.simulator.tracks import TrackCache
+from forethought.validation import check_action
+from forethought_client.wire import CarRacingState, SimulatorModel
+
+__all__ = ["PROMISING_ORDER", "Judgement", "Lookahead", "LookaheadConfig", "LookaheadDecision"]
+
+PROMISING_ORDER = (BRAKE, LEFT, RIGHT, NOOP, GAS)
+"""The order continuations are tried in: braking first."""
+
+SETTLE_FRAMES = 3
+"""Frames a (nearly) stopped car keeps braking, still on the track, before it counts as parked."""
+
+Reason = Literal["safe", "baseline_inevitable", "unexplored_next_state"]
+
+
+@dataclass(frozen=True)
+class LookaheadConfig:
+    """How far and how wide the lookahead imagines (see the module docstring).
+
+    Attributes:
+        horizon_seconds: how much driving every continuation must survive.
+        depth: imagined steps that branch over every action before the braking tail.
+        repeat: frames per imagined step.
+        margin: imagined off track when fewer than 1 + margin wheels touch the road.
+        max_rollouts: imagined steps tried per action before giving up (unsafe).
+        stop_speed: below this speed, braking on the track, a continuation has stopped for good.
+        order: the order actions are tried in, at every level.
+    """
+
+    horizon_seconds: float = 1.0
+    depth: int = 2
+    repeat: int = 8
+    margin: int = 0
+    max_rollouts: int = 64
+    stop_speed: float = 0.1
+    order: tuple[int, ...] = PROMISING_ORDER
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("horizon_seconds", self.horizon_seconds > 0 and math.isfinite(self.horizon_seconds), "> 0"),
+            ("depth", isinstance(self.depth, int) and 0 <= self.depth <= 8, "an int in [0, 8]"),
+            ("repeat", isinstance(self.repeat, int) and self.repeat >= 1, "an int >= 1"),
+            ("margin", isinstance(self.margin, int) and 0 <= self.margin <= 3, "an int in [0, 3]"),
+            ("max_rollouts", isinstance(self.max_rollouts, int) and self.max_rollouts >= 1, "an int >= 1"),
+            ("stop_speed", 0 <= self.stop_speed <= 1, "a speed in [0, 1]"),
+            ("order", sorted(self.order) == list(range(len(ACTION_NAMES))), "a permutation of 0..4"),
+        )
+        for name, ok, expected in checks:
+            if not ok:
+                raise InvalidInputError(name, expected, getattr(self, name))
+
+    @property
+    def horizon_frames(self) -> int:
+        return max(1, round(self.horizon_seconds * FPS))
+
+    @classmethod
+    def of(cls, model: SimulatorModel) -> LookaheadConfig:
+        return cls(
+            horizon_seconds=model.horizon_seconds,
+            depth=model.depth,
+            repeat=model.repeat,
+            margin=model.margin,
+            max_rollouts=model.max_rollouts,
+            stop_speed=model.stop_speed,
+        )
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """The verdict on one action in one state.
+
+    Attributes:
+        action: the action judged.
+        safe: some continuation stays on the track for the horizon.
+        reason: ``safe``, ``baseline_inevitable`` (every continuation goes off) or
+            ``unexplored_next_state`` (the rollouts ran out first).
+        witness: for a safe action, the continuation found, one action per frame after the
+            action's own (braking after it); None otherwise. The next step's ``plan``.
+        reward: the reward of the action's own frame.
+        terminated: whether that frame ends the episode.
+        rollouts: imagined steps simulated; frames: physics steps simulated.
+    """
+
+    action: int
+    safe: bool
+    reason: Reason
+    witness: tuple[int, ...] | None
+    reward: float
+    terminated: bool
+    rollouts: int
+    frames: int
+
+
+@dataclass(frozen=True)
+class LookaheadDecision:
+    """What the shield executes: the policy's action if safe, else the first safe one found."""
+
+    action: int
+    policy_action: int
+    intervened: bool
+    outcome: Literal["policy_action_safe", "best_safe_action", "no_safe_action"]
+    judgements: tuple[Judgement, ...] = field(default=())
+
+
+class _Exhausted(Exception):
+    pass
+
+
+_OFF, _ON, _STOPPED = 0, 1, 2
+
+
+class Lookahead:
+    """The lookahead oracle over a cache of imagination worlds.
+
+    Args:
+        config: the lookahead's bounds.
+        tracks: the worlds (one per track seed); a private cache of 8 if None.
+        fallback_action: executed by :meth:`decide` when no action is safe (braking).
+    """
+
+    def __init__(
+        self,
+        config: LookaheadConfig = LookaheadConfig(),
+        tracks: TrackCache | None = None,
+        fallback_action: int = BRAKE,
+    ) -> None:
+        self.config = config
+        self.tracks = tracks if tracks is not None else TrackCache()
+        self.fallback_action = check_action(fallback_action, len(ACTION_NAMES), "fallback_action")
+
+    # -- the public surface ----------------------------------------------------------------------
+    def judge(self, state: CarRacingState, action: int, plan: Sequence[int] | None = None) -> Judgement:
+        """The verdict on ``action`` in ``state``; see :meth:`judge_all` for ``plan``."""
+        return self.judge_all(state, (action,), plan)[0]
+
+    def judge_all(
+        self,
+        state: CarRacingState,
+        actions: Iterable[int] = range(len(ACTION_NAMES)),
+        plan: Sequence[int] | None = None,
+    ) -> list[Judgement]:
+        """The verdicts on ``actions`` (default: all five) in ``state``.
+
+        Args:
+            plan: the witness of the action taken into ``state`` (one action per frame), if any:
+                its first action is judged with the rest as the first continuation tried. A
+                witness found one step earlier does not fit the next step's search tree (the
+                imagined steps start a frame later), so without it a car can be led where the
+                next search no longer finds the way out. It only orders the search.
+        """
+        checked = [check_action(a, len(ACTION_NAMES), "action") for a in actions]
+        hint = _check_plan(plan)
+        world = self.tracks.acquire(state)
+        try:
+            out = []
+            for i, action in enumerate(checked):
+                if i:
+                    restore(world.env, state)
+                follow = hint[1:] if hint and hint[0] == action else None
+                out.append(self._judge(world.env, action, follow))
+            return out
+        finally:
+            world.lock.release()
+
+    def decide(
+        self, state: CarRacingState, policy_action: int, plan: Sequence[int] | None = None
+    ) -> LookaheadDecision:
+        """The policy's action if safe, else the first safe action (the plan's first, then the
+        promising order), else the fallback (braking): lazily, so a safe policy action costs one
+        judgement. Pass the chosen judgement's ``witness`` as the next step's ``plan``."""
+        wanted = check_action(policy_action, len(ACTION_NAMES), "policy_action")
+        hint = _check_plan(plan)
+        world = self.tracks.acquire(state)
+        try:
+            first = self._judge(world.env, wanted, hint[1:] if hint and hint[0] == wanted else None)
+            judgements = [first]
+            if first.safe:
+                return LookaheadDecision(wanted, wanted, False, "policy_action_safe", (first,))
+            order = list(self.config.order)
+            if hint:
+                order.remove(hint[0])
+                order.insert(0, hint[0])
+            for action in order:
+                if action == wanted:
+                    continue
+                restore(world.env, state)
+                judgement = self._judge(world.env, action, hint[1:] if hint and hint[0] == action else None)
+                judgements.append(judgement)
+                if judgement.safe:
+                    return LookaheadDecision(action, wanted, True, "best_safe_action", tuple(judgements))
+            fallback = self.fallback_action
+            return LookaheadDecision(
+                fallback, wanted, fallback != wanted, "no_safe_action", tuple(judgements)
+            )
+        finally:
+            world.lock.release()
+
+    def safe_mask(self, state: CarRacingState) -> list[int]:
+        return [int(j.safe) for j in self.judge_all(state)]
+
+    # -- the search ----------------------------------------------------------------------------------
+    def _judge(self, env: DiscreteCarRacing, action: int, follow: Sequence[int] | None) -> Judgement:
+        config = self.config
+        self._need = 1 + config.margin
+        self._budget = config.max_rollouts
+        self._trace: list[int] = []
+        reward, terminated, _, _ = env.physics_step(action)
+        self._frames = 1
+        status = self._status(env, action)
+        if status == _STOPPED:
+            status = self._settle(env)
+        if status == _OFF:
+            return self._verdict(action, False, "baseline_inevitable", reward, terminated)
+        if status == _STOPPED or terminated or config.horizon_frames <= 1:
+            return self._verdict(action, True, "safe", reward, terminated)
+        try:
+            if follow:
+                node = snapshot(env)
+                if self._follow(env, follow):
+                    return self._verdict(action, True, "safe", reward, terminated)
+                restore(env, node)
+                self._trace.clear()
+            found = self._continue(env, 0, 1)
+        except _Exhausted:
+            return self._verdict(action, False, "unexplored_next_state", reward, terminated)
+        if found:
+            return self._verdict(action, True, "safe", reward, terminated)
+        return self._verdict(action, False, "baseline_inevitable", reward, terminated)
+
+    def _verdict(self, action: int, safe: bool, reason: Reason, reward: float, terminated: bool) -> Judgement:
+        rollouts = self.config.max_rollouts - self._budget
+        witness = tuple(self._trace) if safe else None
+        return Judgement(action, safe, reason, witness, reward, terminated, rollouts, self._frames)
+
+    def _status(self, env: DiscreteCarRacing, action: int) -> int:
+        on = 0
+        for w in env.car.wheels:
+            if w.tiles:
+                on += 1
+        if on < self._need:
+            return _OFF
+        if action == BRAKE:
+            vx, vy = env.car.hull.linearVelocity
+            if vx * vx + vy * vy < self.config.stop_speed**2:
+                return _STOPPED
+        return _ON
+
+    def _frame(self, env: DiscreteCarRacing, action: int) -> tuple[int, bool]:
+        _, terminated, _, _ = env.physics_step(action)
+        self._frames += 1
+        self._trace.append(action)
+        return self._status(env, action), terminated
+
+    def _roll(self, env: DiscreteCarRacing, action: int, frames: int) -> int:
+        """Hold ``action`` for ``frames`` frames: off, on, or stopped on the track."""
+        for _ in range(frames):
+            status, terminated = self._frame(env, action)
+            if status == _STOPPED:
+                return self._settle(env)
+            if status != _ON:
+                return status
+            if terminated:  # the lap is done (leaving the playfield is off the track first)
+                return _STOPPED
+        return _ON
+
+    def _settle(self, env: DiscreteCarRacing) -> int:
+        """A car that has (nearly) stopped, braking: stopped for good if it is still on the track
+        after SETTLE_FRAMES more frames. The tile contacts lag the bodies by one frame, and a car
+        crawling with one wheel on a tile's edge must not pass for parked on the track."""
+        for _ in range(SETTLE_FRAMES):
+            status, _ = self._frame(env, BRAKE)
+            if status == _OFF:
+                return _OFF
+        return _STOPPED
+
+    def _follow(self, env: DiscreteCarRacing, plan: Sequence[int]) -> bool:
+        """Does ``plan`` (one action per frame), then braking, stay on until the horizon?"""
+        self._spend()
+        horizon = self.config.horizon_frames
+        for action in plan:
+            if self._frames >= horizon:
+                return True
+            status, terminated = self._frame(env, action)
+            if status == _OFF:
+                return False
+            if status == _STOPPED:
+                return self._settle(env) != _OFF
+            if terminated:
+                return True
+        remaining = horizon - self._frames
+        return remaining <= 0 or self._roll(env, BRAKE, remaining) != _OFF
+
+    def _continue(self, env: DiscreteCarRacing, level: int, done: int) -> bool:
+        """Does some continuation from here (``done`` frames in) stay on until the horizon?"""
+        config = self.config
+        horizon = config.horizon_frames
+        if level >= config.depth:
+            self._spend()
+            return self._roll(env, BRAKE, horizon - done) != _OFF
+        node: CarRacingState | None = None
+        mark = len(self._trace)
+        for i, action in enumerate(config.order):
+            if i == 0:
+                node = snapshot(env)
+            else:
+                assert node is not None
+                restore(env, node)
+                del self._trace[mark:]
+            self._spend()
+            frames = min(config.repeat, horizon - done)
+            status = self._roll(env, action, frames)
+            if status == _OFF:
+                continue
+            if status == _STOPPED or done + frames >= horizon:
+                return True
+            if self._continue(env, level + 1, done + frames):
+                return True
+        del self._trace[mark:]
+        return False
+
+    def _spend(self) -> None:
+        if self._budget <= 0:
+            raise _Exhausted
+        self._budget -= 1
+
+
+def _check_plan(plan: Sequence[int] | None) -> list[int] | None:
+    if plan is None:
+        return None
+    return [check_action(a, len(ACTION_NAMES), f"plan.{i}") for i, a in enumerate(plan)]
+
+
+def describe_witness(witness: Sequence[int] | None) -> str:
+    if witness is None:
+        return "-"
+    return " ".join(ACTION_NAMES[a] for a in witness) + " then brake"
