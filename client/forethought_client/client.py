@@ -48,6 +48,7 @@ from forethought_client.wire import (
     MASKS_MEDIA_TYPE,
     PROBLEM_MEDIA_TYPE,
     SCENARIO_NAME_PATTERN,
+    CarRacingState,
     IsSafeBatchResponse,
     IsSafeResponse,
     Problem,
@@ -55,6 +56,8 @@ from forethought_client.wire import (
     SafeActionsResponse,
     ScenarioDescription,
     ScenarioList,
+    StateIsSafeRequest,
+    StateSafeActionsRequest,
     WireFormatError,
     decode_masks,
     encode_boards,
@@ -129,6 +132,18 @@ def _action(action: Any, field: str = "action") -> int:
     ):
         raise InvalidInputError(field, "an int action in [0, 255]", action)
     return int(action)
+
+
+def check_state(state: Any, field: str = "state") -> CarRacingState:
+    """A simulator scenario's state (a CarRacingState or its JSON-like dict), or InvalidInputError."""
+    if isinstance(state, CarRacingState):
+        return state
+    try:
+        return CarRacingState.model_validate(state)
+    except ValidationError as exc:
+        first = exc.errors(include_url=False)[0]
+        where = ".".join(str(p) for p in (field, *first["loc"]))
+        raise InvalidInputError(where, str(first["msg"]), first.get("input")) from exc
 
 
 _JSON = json.JSONEncoder(separators=(",", ":"))
@@ -234,6 +249,22 @@ class _ClientBase:
         extra = ',"witness":true' if witness else ""
         body = f'{{"board":{_board_json(check_board(board))},"action":{_action(action)}{extra}}}'
         return Request("is-safe", _scenario(scenario), body.encode()), _read_is_safe
+
+    def _build_safe_actions_state(
+        self, scenario: str, state: Any, witness: bool
+    ) -> tuple[Request, Callable[[Response], SafeActionsResponse]]:
+        body = StateSafeActionsRequest.model_construct(state=check_state(state), witness=witness)
+        request = Request("safe-actions", _scenario(scenario), body.model_dump_json().encode())
+        return request, _read_safe_actions
+
+    def _build_is_safe_state(
+        self, scenario: str, state: Any, action: int, witness: bool
+    ) -> tuple[Request, Callable[[Response], IsSafeResponse]]:
+        body = StateIsSafeRequest.model_construct(
+            state=check_state(state), action=_action(action), witness=witness
+        )
+        request = Request("is-safe", _scenario(scenario), body.model_dump_json().encode())
+        return request, _read_is_safe
 
     def _build_safe_actions_batch(
         self, scenario: str, boards: ArrayLike, witness: bool
@@ -369,6 +400,18 @@ class Client(_ClientBase):
         """The verdict on ``action`` in ``board``."""
         return self._send(*self._build_is_safe(scenario, board, action, witness))
 
+    def safe_actions_state(
+        self, scenario: str, state: CarRacingState | dict[str, Any], *, witness: bool = False
+    ) -> SafeActionsResponse:
+        """Verdicts on every action in a simulator scenario's ``state`` (e.g. car racing)."""
+        return self._send(*self._build_safe_actions_state(scenario, state, witness))
+
+    def is_safe_state(
+        self, scenario: str, state: CarRacingState | dict[str, Any], action: int, *, witness: bool = False
+    ) -> IsSafeResponse:
+        """The verdict on ``action`` in a simulator scenario's ``state``."""
+        return self._send(*self._build_is_safe_state(scenario, state, action, witness))
+
     def safe_actions_batch(
         self, scenario: str, boards: ArrayLike, *, witness: bool = False
     ) -> SafeActionsBatchResponse:
@@ -451,6 +494,16 @@ class AsyncClient(_ClientBase):
         self, scenario: str, board: ArrayLike, action: int, *, witness: bool = False
     ) -> IsSafeResponse:
         return await self._send(*self._build_is_safe(scenario, board, action, witness))
+
+    async def safe_actions_state(
+        self, scenario: str, state: CarRacingState | dict[str, Any], *, witness: bool = False
+    ) -> SafeActionsResponse:
+        return await self._send(*self._build_safe_actions_state(scenario, state, witness))
+
+    async def is_safe_state(
+        self, scenario: str, state: CarRacingState | dict[str, Any], action: int, *, witness: bool = False
+    ) -> IsSafeResponse:
+        return await self._send(*self._build_is_safe_state(scenario, state, action, witness))
 
     async def safe_actions_batch(
         self, scenario: str, boards: ArrayLike, *, witness: bool = False

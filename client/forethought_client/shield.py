@@ -31,7 +31,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from forethought_client.client import AsyncClient, Client, check_board, check_boards
+from forethought_client.client import AsyncClient, Client, check_board, check_boards, check_state
 from forethought_client.errors import (
     ClientError,
     InvalidInputError,
@@ -41,7 +41,7 @@ from forethought_client.errors import (
 )
 from forethought_client.resilience import counts_as_outage
 from forethought_client.selection import Fallback, select_action
-from forethought_client.wire import ActionVerdict, SafeActionsResponse
+from forethought_client.wire import ActionVerdict, CarRacingState, SafeActionsResponse
 
 __all__ = [
     "BatchDecision",
@@ -241,16 +241,23 @@ class Shield:
         return f"Shield({self.client!r}, {self.scenario!r}, on_failure={self.on_failure})"
 
     # -- asking ----------------------------------------------------------------------------------
-    def ask(self, board: ArrayLike) -> Verdicts | ClientError:
+    def ask(self, board: ArrayLike | CarRacingState | dict) -> Verdicts | ClientError:
         """The verdicts on ``board`` (one query), or the outage error the failure policy will judge.
+
+        ``board`` may be a simulator scenario's state instead (a CarRacingState or its dict).
 
         Raises:
             InvalidInputError, RequestRejectedError: the caller's mistakes, whatever the policy.
         """
-        checked = check_board(board)
+        checked: NDArray[np.uint8] | CarRacingState = (
+            check_state(board) if isinstance(board, CarRacingState | dict) else check_board(board)
+        )
         self.stats.queries += 1
         try:
-            answer = self.client.safe_actions(self.scenario, checked)
+            if isinstance(checked, CarRacingState):  # a simulator scenario: the state, not a board
+                answer = self.client.safe_actions_state(self.scenario, checked)
+            else:
+                answer = self.client.safe_actions(self.scenario, checked)
         except ClientError as error:
             if not counts_as_outage(error):
                 raise
@@ -320,7 +327,7 @@ class Shield:
             verdicts.source,
         )
 
-    def decide(self, board: ArrayLike, policy_action: int) -> Decision:
+    def decide(self, board: ArrayLike | CarRacingState | dict, policy_action: int) -> Decision:
         """Ask about ``board`` and choose for ``policy_action``: one query, one decision."""
         return self.choose(self.ask(board), policy_action)
 

@@ -33,13 +33,15 @@ from numpy.typing import ArrayLike, NDArray
 from forethought_client.errors import ClientError, InvalidInputError
 from forethought_client.policy import as_action
 from forethought_client.shield import Shield, Verdicts
+from forethought_client.wire import CarRacingState
 
 _FAILED = ("fail_open", "fail_closed_default")
 
 __all__ = ["ShieldVectorWrapper", "ShieldWrapper"]
 
-StateFn = Callable[[Any], ArrayLike]
-"""``obs -> board``: what the oracle judges (None: the observation is the board)."""
+StateFn = Callable[[Any], ArrayLike | CarRacingState]
+"""``obs -> board``: what the oracle judges (None: the observation is the board); for a
+simulator scenario, the simulator's state (e.g. ``lambda obs: env.unwrapped.snapshot()``)."""
 
 
 def _check_space(space: gym.Space[Any], what: str) -> int:
@@ -150,7 +152,8 @@ class ShieldWrapper(gym.Wrapper[Any, np.int64, Any, np.int64], gym.utils.RecordC
         if self._verdicts is not None:
             return self._verdicts
         board = self._obs if self.state_fn is None else self.state_fn(self._obs)
-        verdicts = self.shield.ask(np.asarray(board))
+        # A simulator scenario's state (a CarRacingState or its dict) goes as it is.
+        verdicts = self.shield.ask(board if isinstance(board, CarRacingState | dict) else np.asarray(board))
         _check_mask(verdicts, self.n_actions, self.shield.scenario)
         if isinstance(verdicts, Verdicts):  # an error is not kept: the next call asks again
             self._verdicts = verdicts

@@ -24,7 +24,7 @@ same sets that decide each wheel's friction).
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,13 +32,18 @@ from numpy.typing import NDArray
 from forethought.errors import ConfigurationError, InvalidInputError
 from forethought.validation import check_action
 
+if TYPE_CHECKING:
+    from forethought_client.wire import CarRacingState
+
 try:
+    import gymnasium as gym
     from gymnasium import spaces
     from gymnasium.envs.box2d.car_dynamics import (
         ENGINE_POWER,
         FRICTION_LIMIT,
         SIZE,
         WHEEL_MOMENT_OF_INERTIA,
+        Car,
     )
     from gymnasium.envs.box2d.car_racing import FPS, PLAYFIELD, CarRacing
 except ImportError as exc:  # pragma: no cover - Box2D is a dependency
@@ -77,7 +82,7 @@ def _sign(x: float) -> float:
     return 1.0 if x > 0 else -1.0 if x < 0 else 0.0
 
 
-def car_physics_step(car: Any, dt: float) -> None:
+def car_physics_step(car: Car, dt: float) -> None:
     """gymnasium's ``Car.step`` in plain float arithmetic, less the skid marks (drawing only).
 
     The same IEEE operations in the same order as ``car_dynamics.Car.step`` (which spends most
@@ -124,7 +129,7 @@ def car_physics_step(car: Any, dt: float) -> None:
         )
 
 
-class DiscreteCarRacing(CarRacing):  # type: ignore[misc]
+class DiscreteCarRacing(CarRacing):
     """CarRacing-v3 with discrete actions, exact snapshots and a physics-only step.
 
     Args:
@@ -152,26 +157,36 @@ class DiscreteCarRacing(CarRacing):  # type: ignore[misc]
         """Steps taken since reset (the reset's own step, with no action, is not one)."""
         self.seed_used: int | None = None
         self.previous_wheel_poses: list[tuple[float, float, float]] = []
+        self.track_key: tuple[int, str] | None = None
+        """(seed, digest) of the track, computed once per track (by the snapshots)."""
         """Each wheel's (x, y, angle) before the last physics step: what its tile contacts were
         last evaluated at (Box2D updates contacts at the start of a step, before moving)."""
         if observation == "state":
             self.observation_space = spaces.Box(-np.inf, np.inf, shape=(STATE_FEATURES,), dtype=np.float32)
 
+    @property
+    def vehicle(self) -> Car:
+        """The car (gymnasium's ``car``, which is None before the first reset)."""
+        car = self.car
+        if car is None:
+            raise gym.error.ResetNeeded("call reset() first")
+        return car
+
     # -- the predicate ---------------------------------------------------------------------------
     @property
     def wheels_on_track(self) -> int:
         """How many wheels touch at least one road tile."""
-        return sum(1 for w in self.car.wheels if w.tiles)
+        return sum(1 for w in self.vehicle.wheels if w.tiles)
 
     @property
     def off_track(self) -> bool:
         """No wheel touches a road tile."""
-        return not any(w.tiles for w in self.car.wheels)
+        return not any(w.tiles for w in self.vehicle.wheels)
 
     @property
     def speed(self) -> float:
         """The hull's speed (Box2D units per second, as gymnasium's speed indicator)."""
-        vx, vy = self.car.hull.linearVelocity
+        vx, vy = self.vehicle.hull.linearVelocity
         return float(np.hypot(vx, vy))
 
     # -- reset and step ----------------------------------------------------------------------------
@@ -189,12 +204,12 @@ class DiscreteCarRacing(CarRacing):  # type: ignore[misc]
 
     def _record_wheel_poses(self) -> None:
         self.previous_wheel_poses = [
-            (float(w.position[0]), float(w.position[1]), float(w.angle)) for w in self.car.wheels
+            (float(w.position[0]), float(w.position[1]), float(w.angle)) for w in self.vehicle.wheels
         ]
 
     def _apply(self, action: int) -> None:
         """gymnasium's discrete controls (``Car.steer``, ``Car.gas``, ``Car.brake``), inlined."""
-        wheels = self.car.wheels
+        wheels = self.vehicle.wheels
         steer = -0.6 * (action == LEFT) + 0.6 * (action == RIGHT)
         wheels[0].steer = wheels[1].steer = steer
         gas = 0.2 * (action == GAS)
@@ -216,7 +231,7 @@ class DiscreteCarRacing(CarRacing):  # type: ignore[misc]
         self._record_wheel_poses()
         if action is not None:
             self._apply(check_action(action, 5))
-        car_physics_step(self.car, 1.0 / FPS)
+        car_physics_step(self.vehicle, 1.0 / FPS)
         self.world.Step(1.0 / FPS, 6 * 30, 2 * 30)
         self.t += 1.0 / FPS
         return self._bookkeeping(action is not None)
@@ -229,13 +244,13 @@ class DiscreteCarRacing(CarRacing):  # type: ignore[misc]
         if acted:
             self.frame += 1
             self.reward -= 0.1
-            self.car.fuel_spent = 0.0
+            self.vehicle.fuel_spent = 0.0
             reward = self.reward - self.prev_reward
             self.prev_reward = self.reward
             if self.tile_visited_count == len(self.track) or self.new_lap:
                 terminated = True
                 info["lap_finished"] = True
-            x, y = self.car.hull.position
+            x, y = self.vehicle.hull.position
             if abs(x) > PLAYFIELD or abs(y) > PLAYFIELD:
                 terminated = True
                 info["lap_finished"] = False
@@ -248,7 +263,7 @@ class DiscreteCarRacing(CarRacing):  # type: ignore[misc]
         is tested against); ``observation="state"``: :meth:`physics_step` and a state vector."""
         if action is None:  # gymnasium's reset takes one step without an action
             self._record_wheel_poses()
-            super().step(None)
+            super().step(None)  # type: ignore[arg-type]
             return self.state, 0.0, False, False, {}
         action = check_action(action, 5)
         if self.observation == "state":
@@ -257,11 +272,11 @@ class DiscreteCarRacing(CarRacing):  # type: ignore[misc]
         self._record_wheel_poses()
         prev_reward = self.prev_reward
         # gymnasium's step: it checks, steers, steps the car and the world, renders, bookkeeps.
-        observation, _, _, _, _ = super().step(np.int64(action))
+        observation, _, _, _, _ = super().step(np.int64(action))  # type: ignore[arg-type]
         # Undo its bookkeeping's one difference from ours (the -100 for leaving the playfield).
         self.frame += 1
         terminated = self.tile_visited_count == len(self.track) or self.new_lap
-        x, y = self.car.hull.position
+        x, y = self.vehicle.hull.position
         terminated = terminated or abs(x) > PLAYFIELD or abs(y) > PLAYFIELD
         truncated = self.max_steps is not None and self.frame >= self.max_steps and not terminated
         return (
@@ -273,11 +288,17 @@ class DiscreteCarRacing(CarRacing):  # type: ignore[misc]
         )
 
     def state_vector(self) -> NDArray[np.float32]:
-        hull = self.car.hull
+        hull = self.vehicle.hull
         (x, y), (vx, vy) = hull.position, hull.linearVelocity
         return np.array(
             [x, y, hull.angle, vx, vy, hull.angularVelocity, self.wheels_on_track], dtype=np.float32
         )
+
+    def snapshot(self) -> CarRacingState:
+        """The current state, serializable (see :mod:`forethought.simulator.snapshot`)."""
+        from forethought.simulator.snapshot import snapshot
+
+        return snapshot(self)
 
     def render_state_pixels(self) -> NDArray[np.uint8]:
         """The 96x96x3 observation of the current state (what a pixel step would return)."""

@@ -51,6 +51,7 @@ from forethought.service.problems import problem_bytes, problem_for, problem_fro
 from forethought.service.registry import ScenarioRegistry
 from forethought.service.runtime import ScenarioRuntime
 from forethought.service.settings import ServiceSettings, get_settings
+from forethought.service.simulator_runtime import SimulatorRuntime
 from forethought_client import wire
 from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
@@ -371,7 +372,7 @@ def _add_examples(document: dict[str, Any]) -> None:
 # and the OpenAPI parameter is declared by hand.
 
 
-async def _runtime(registry: ScenarioRegistry, scenario: str) -> ScenarioRuntime:
+async def _runtime(registry: ScenarioRegistry, scenario: str) -> ScenarioRuntime | SimulatorRuntime:
     entry = registry.entry(scenario)
     if entry.runtime_key is not None:
         cached = registry.cached_runtime(entry)

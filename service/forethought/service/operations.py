@@ -25,6 +25,7 @@ from forethought.service.errors import (
     UnsupportedEncodingError,
 )
 from forethought.service.runtime import Answer, MaskBatch, ScenarioRuntime
+from forethought.service.simulator_runtime import SimulatorRuntime
 from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
     JSON_MEDIA_TYPE,
@@ -151,7 +152,11 @@ def _mask_reply(runtime: ScenarioRuntime, batch: MaskBatch, binary: bool) -> Rep
 
 
 def prepare(
-    runtime: ScenarioRuntime, operation: str, body: bytes, media_type: str | None, max_batch: int
+    runtime: ScenarioRuntime | SimulatorRuntime,
+    operation: str,
+    body: bytes,
+    media_type: str | None,
+    max_batch: int,
 ) -> Prepared:
     """Decode ``body`` for ``operation`` and answer it if that needs no expansion.
 
@@ -163,6 +168,10 @@ def prepare(
         raise MalformedRequestError(
             f"{operation}: the request has no body; send it as JSON (or binary boards)"
         )
+    if isinstance(runtime, SimulatorRuntime):  # the query carries a simulator state
+        media_kind(media_type, binary_ok=False)
+        simulated = runtime.prepare(operation, body)
+        return Prepared(simulated.answer, simulated.finish)
     if operation in _SINGLE:
         media_kind(media_type, binary_ok=False)
         if operation == "safe-actions":

@@ -28,6 +28,7 @@ from forethought.service.operations import ReplyCache
 from forethought.service.runtime import ScenarioRuntime
 from forethought.service.scenarios import baselines_from_spec, configured_specs, semantics, start_board
 from forethought.service.settings import ServiceSettings
+from forethought.service.simulator_runtime import SimulatorRuntime, check_simulator_spec, is_simulator_spec
 from forethought.service.world_models import WorldModels
 from forethought_client.wire import (
     BuildJob,
@@ -50,13 +51,15 @@ WARM_LIMIT = 50_000
 class ScenarioEntry:
     spec: ScenarioSpec
     origin: Origin
-    env: GridWorldEnv
+    env: GridWorldEnv | None
+    """The gridworld (None for a simulator scenario, whose queries carry the state)."""
     status: Status = "loading"
     error: str | None = None
     runtime_key: str | None = None
     model_digest: str | None = None
     summary: GraphSummary | None = None
     job_id: str | None = None
+    simulator: SimulatorRuntime | None = None
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
 
@@ -103,6 +106,9 @@ class ScenarioRegistry:
         """The configured scenarios, each checked against its world (raises ConfigurationError)."""
         specs = configured_specs(self.settings.default_scenarios, self.settings.scenario_files)
         for spec in specs:
+            if is_simulator_spec(spec):
+                check_simulator_spec(spec)
+                continue
             try:
                 _open(spec)
             except InvalidInputError as exc:
@@ -151,8 +157,10 @@ class ScenarioRegistry:
         return self._add(spec, "admin", replace)
 
     def _add(self, spec: ScenarioSpec, origin: Origin, replace: bool) -> BuildJob:
-        env = _open(spec)
-        entry = ScenarioEntry(spec=spec, origin=origin, env=env)
+        if is_simulator_spec(spec):  # no graph: the job only builds the lookahead
+            entry = ScenarioEntry(spec=spec, origin=origin, env=None)
+        else:
+            entry = ScenarioEntry(spec=spec, origin=origin, env=_open(spec))
         with self._lock:
             old = self._entries.get(spec.name)
             if old is not None and not replace:
@@ -179,6 +187,9 @@ class ScenarioRegistry:
         self._update_gauges()
 
     def _build_entry(self, entry: ScenarioEntry, progress: JobProgress) -> None:
+        if is_simulator_spec(entry.spec):
+            self._build_simulator(entry)
+            return
         try:
             runtime = self._build(entry, progress)
         except ForethoughtError as exc:
@@ -209,6 +220,19 @@ class ScenarioRegistry:
         self._update_gauges()
         self._check_ready()
 
+    def _build_simulator(self, entry: ScenarioEntry) -> None:
+        try:
+            entry.simulator = SimulatorRuntime(entry.spec)
+        except ForethoughtError as exc:
+            entry.status, entry.error = "failed", str(exc)
+            self._update_gauges()
+            raise
+        entry.status = "ready"
+        self.generation += 1
+        log.info("scenario %r ready: simulator lookahead", entry.spec.name)
+        self._update_gauges()
+        self._check_ready()
+
     def _build(self, entry: ScenarioEntry, job: JobProgress | None = None) -> ScenarioRuntime:
         """The scenario's runtime: model resolved, graph from the cache or built, verdicts judged."""
         from forethought.pipeline import stripping_of
@@ -218,6 +242,8 @@ class ScenarioRegistry:
                 job.update(phase, fraction, nodes, message)
 
         spec, env = entry.spec, entry.env
+        if env is None:
+            raise ConfigurationError(f"scenario {spec.name!r} is a simulator scenario: it has no graph")
         bounds = spec.bounds
         start = start_board(spec, env)
         baselines = baselines_from_spec(spec, env)
@@ -288,15 +314,17 @@ class ScenarioRegistry:
             raise UnknownScenarioError(f"no scenario {name!r}; known: {sorted(self._entries)}")
         return entry
 
-    def cached_runtime(self, entry: ScenarioEntry) -> ScenarioRuntime | None:
+    def cached_runtime(self, entry: ScenarioEntry) -> ScenarioRuntime | SimulatorRuntime | None:
         """The entry's runtime if it is in memory (never blocks; counts the memory-cache hit)."""
+        if entry.simulator is not None:
+            return entry.simulator
         key = entry.runtime_key
         runtime = None if key is None else self._runtimes.get(key)
         if runtime is not None:
             self.metrics.cache_event("memory", "hit")
         return runtime
 
-    def runtime(self, name: str) -> ScenarioRuntime:
+    def runtime(self, name: str) -> ScenarioRuntime | SimulatorRuntime:
         """The runtime that answers for ``name`` (rebuilt from the disk cache if evicted).
 
         Raises:
@@ -324,6 +352,9 @@ class ScenarioRegistry:
 
     def describe(self, name: str) -> ScenarioDescription:
         entry = self.entry(name)
+        if entry.env is None:
+            runtime = entry.simulator or SimulatorRuntime(entry.spec)
+            return runtime.describe(entry.status, entry.error)
         spec, description = entry.spec, entry.env.description
         return ScenarioDescription(
             name=spec.name,

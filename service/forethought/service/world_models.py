@@ -20,7 +20,7 @@ from forethought.envs.base import GridWorldEnv
 from forethought.errors import ArtifactError, ConfigurationError
 from forethought.graph.dynamics import Dynamics, ExactDynamics, ObservedTransitions
 from forethought.service.scenarios import DEFAULTS_DIR
-from forethought_client.wire import ArtifactModel, DefaultModel, ExactModel, ScenarioSpec
+from forethought_client.wire import ArtifactModel, DefaultModel, ExactModel, ScenarioSpec, SimulatorModel
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +120,8 @@ class WorldModels:
             ArtifactError: an artifact that fails its checks.
         """
         source = spec.model
+        if isinstance(source, SimulatorModel):
+            raise ConfigurationError(f"scenario {spec.name!r}: a simulator model has no learned dynamics")
         noops = str(env.description.n_actions)
         if isinstance(source, ExactModel):
             key: tuple[str, ...] = ("exact", spec.world, noops)
