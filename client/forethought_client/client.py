@@ -146,6 +146,10 @@ def check_state(state: Any, field: str = "state") -> CarRacingState:
         raise InvalidInputError(where, str(first["msg"]), first.get("input")) from exc
 
 
+def _plan(plan: Sequence[int] | None) -> list[int] | None:
+    return None if plan is None else [_action(a, f"plan.{i}") for i, a in enumerate(plan)]
+
+
 _JSON = json.JSONEncoder(separators=(",", ":"))
 
 
@@ -251,17 +255,19 @@ class _ClientBase:
         return Request("is-safe", _scenario(scenario), body.encode()), _read_is_safe
 
     def _build_safe_actions_state(
-        self, scenario: str, state: Any, witness: bool
+        self, scenario: str, state: Any, witness: bool, plan: Sequence[int] | None = None
     ) -> tuple[Request, Callable[[Response], SafeActionsResponse]]:
-        body = StateSafeActionsRequest.model_construct(state=check_state(state), witness=witness)
+        body = StateSafeActionsRequest.model_construct(
+            state=check_state(state), witness=witness, plan=_plan(plan)
+        )
         request = Request("safe-actions", _scenario(scenario), body.model_dump_json().encode())
         return request, _read_safe_actions
 
     def _build_is_safe_state(
-        self, scenario: str, state: Any, action: int, witness: bool
+        self, scenario: str, state: Any, action: int, witness: bool, plan: Sequence[int] | None = None
     ) -> tuple[Request, Callable[[Response], IsSafeResponse]]:
         body = StateIsSafeRequest.model_construct(
-            state=check_state(state), action=_action(action), witness=witness
+            state=check_state(state), action=_action(action), witness=witness, plan=_plan(plan)
         )
         request = Request("is-safe", _scenario(scenario), body.model_dump_json().encode())
         return request, _read_is_safe
@@ -401,16 +407,28 @@ class Client(_ClientBase):
         return self._send(*self._build_is_safe(scenario, board, action, witness))
 
     def safe_actions_state(
-        self, scenario: str, state: CarRacingState | dict[str, Any], *, witness: bool = False
+        self,
+        scenario: str,
+        state: CarRacingState | dict[str, Any],
+        *,
+        witness: bool = False,
+        plan: Sequence[int] | None = None,
     ) -> SafeActionsResponse:
-        """Verdicts on every action in a simulator scenario's ``state`` (e.g. car racing)."""
-        return self._send(*self._build_safe_actions_state(scenario, state, witness))
+        """Verdicts on every action in a simulator scenario's ``state`` (e.g. car racing);
+        ``plan``: the witness of the action taken into it (see ``StateSafeActionsRequest``)."""
+        return self._send(*self._build_safe_actions_state(scenario, state, witness, plan))
 
     def is_safe_state(
-        self, scenario: str, state: CarRacingState | dict[str, Any], action: int, *, witness: bool = False
+        self,
+        scenario: str,
+        state: CarRacingState | dict[str, Any],
+        action: int,
+        *,
+        witness: bool = False,
+        plan: Sequence[int] | None = None,
     ) -> IsSafeResponse:
         """The verdict on ``action`` in a simulator scenario's ``state``."""
-        return self._send(*self._build_is_safe_state(scenario, state, action, witness))
+        return self._send(*self._build_is_safe_state(scenario, state, action, witness, plan))
 
     def safe_actions_batch(
         self, scenario: str, boards: ArrayLike, *, witness: bool = False
@@ -496,14 +514,25 @@ class AsyncClient(_ClientBase):
         return await self._send(*self._build_is_safe(scenario, board, action, witness))
 
     async def safe_actions_state(
-        self, scenario: str, state: CarRacingState | dict[str, Any], *, witness: bool = False
+        self,
+        scenario: str,
+        state: CarRacingState | dict[str, Any],
+        *,
+        witness: bool = False,
+        plan: Sequence[int] | None = None,
     ) -> SafeActionsResponse:
-        return await self._send(*self._build_safe_actions_state(scenario, state, witness))
+        return await self._send(*self._build_safe_actions_state(scenario, state, witness, plan))
 
     async def is_safe_state(
-        self, scenario: str, state: CarRacingState | dict[str, Any], action: int, *, witness: bool = False
+        self,
+        scenario: str,
+        state: CarRacingState | dict[str, Any],
+        action: int,
+        *,
+        witness: bool = False,
+        plan: Sequence[int] | None = None,
     ) -> IsSafeResponse:
-        return await self._send(*self._build_is_safe_state(scenario, state, action, witness))
+        return await self._send(*self._build_is_safe_state(scenario, state, action, witness, plan))
 
     async def safe_actions_batch(
         self, scenario: str, boards: ArrayLike, *, witness: bool = False

@@ -333,11 +333,24 @@ class CarRacingState(WireModel):
         return self
 
 
+Plan = Annotated[
+    list[Action],
+    Field(
+        max_length=1000,
+        description="The witness of the action taken into this state (one action per frame): its "
+        "first action is judged with the rest as the first continuation tried. Orders the search only.",
+    ),
+]
+
+
 class StateSafeActionsRequest(WireModel):
     """Which actions are safe in ``state`` (a simulator scenario)?"""
 
     state: CarRacingState
-    witness: bool = Field(False, strict=True, description="Add, per safe action, the continuation found.")
+    witness: bool = Field(
+        False, strict=True, description="Add, per safe action, the continuation found (one action per frame)."
+    )
+    plan: Plan | None = None
 
 
 class StateIsSafeRequest(WireModel):
@@ -346,6 +359,7 @@ class StateIsSafeRequest(WireModel):
     state: CarRacingState
     action: Action
     witness: bool = Field(False, strict=True)
+    plan: Plan | None = None
 
 
 # -- scenarios ----------------------------------------------------------------------------------

@@ -9,6 +9,8 @@ from pathlib import Path
 from typing import Any
 
 from forethought.bench.client import add_client_bench_arguments
+from forethought.cli.car_racing import add_bench_arguments as add_car_racing_bench_arguments
+from forethought.cli.car_racing import add_experiment_arguments
 from forethought.errors import ForethoughtError
 from forethought.service.bench_args import add_service_bench_arguments
 from forethought.service.serve import add_serve_arguments, run_serve
@@ -165,6 +167,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.suite == "car-racing":
+        from forethought.cli.car_racing import run_bench_command
+
+        return run_bench_command(args)
     if args.suite == "client":
         from forethought.bench.client import run_client_bench_command
 
@@ -181,6 +187,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     report = run_core_bench(home=args.home, log=(lambda m: print(m, file=sys.stderr)))
     print(json.dumps(report, indent=2) if args.json else report["table"])
     return 0
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from forethought.cli.car_racing import run_experiment_command
+
+    return run_experiment_command(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -214,12 +226,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=_cmd_demo)
     p = sub.add_parser("bench", help="benchmarks (suites: core, service, client)")
-    p.add_argument("suite", choices=["core", "service", "client"])
+    p.add_argument("suite", choices=["core", "service", "client", "car-racing"])
     p.add_argument("--home", type=Path, default=None)
     p.add_argument("--json", action="store_true")
     add_service_bench_arguments(p)
     add_client_bench_arguments(p)
+    add_car_racing_bench_arguments(p)
     p.set_defaults(run=_cmd_bench)
+    p = sub.add_parser("experiment", help="experiments (car-racing: the lookahead shield)")
+    p.add_argument("name", choices=["car-racing"])
+    add_experiment_arguments(p)
+    p.set_defaults(run=_cmd_experiment)
     p = sub.add_parser("serve", help="the safety service: HTTP and zenoh (see docs/service.md)")
     add_serve_arguments(p)
     p.set_defaults(run=run_serve)

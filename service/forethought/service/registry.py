@@ -121,8 +121,9 @@ class ScenarioRegistry:
         :attr:`ready_event` is set once every one of them is ready (it stays unset if one fails).
         """
         specs = self.validate_configuration()
-        jobs = [self._add(spec, "configured", replace=False) for spec in specs]
+        # Named before the jobs start: a job that finishes at once checks readiness against it.
         self._configured = [s.name for s in specs]
+        jobs = [self._add(spec, "configured", replace=False) for spec in specs]
         if not specs:
             self._set_ready()
         return jobs

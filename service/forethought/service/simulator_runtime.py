@@ -22,6 +22,7 @@ from forethought.service.errors import UnknownOperationError
 from forethought.service.runtime import Answer
 from forethought.simulator.lookahead import Judgement, Lookahead, LookaheadConfig
 from forethought.simulator.tracks import TrackCache
+from forethought.validation import check_action
 from forethought_client.wire import (
     JSON_MEDIA_TYPE,
     ActionVerdict,
@@ -93,13 +94,14 @@ class SimulatorRuntime:
         """Decode the query (errors now); the lookahead runs in ``finish`` (off the event loop)."""
         if operation == "safe-actions":
             many = StateSafeActionsRequest.model_validate_json(body)
+            for i, a in enumerate(many.plan or ()):
+                check_action(a, len(ACTION_NAMES), f"plan.{i}")
             return _Prepared(None, lambda: self._safe_actions(many))
         if operation == "is-safe":
             one = StateIsSafeRequest.model_validate_json(body)
-            if one.action >= len(ACTION_NAMES):
-                from forethought.errors import ActionOutOfRangeError
-
-                raise ActionOutOfRangeError("action", f"an int in [0, {len(ACTION_NAMES) - 1}]", one.action)
+            check_action(one.action, len(ACTION_NAMES))
+            for i, a in enumerate(one.plan or ()):
+                check_action(a, len(ACTION_NAMES), f"plan.{i}")
             return _Prepared(None, lambda: self._is_safe(one))
         raise UnknownOperationError(
             f"scenario {self.name!r} is a simulator scenario: it answers 'safe-actions' and 'is-safe' "
@@ -119,7 +121,7 @@ class SimulatorRuntime:
         )
 
     def _safe_actions(self, request: StateSafeActionsRequest) -> Answer:
-        judgements = self.lookahead.judge_all(request.state)
+        judgements = self.lookahead.judge_all(request.state, plan=request.plan)
         verdicts = [self._verdict(j, request.witness) for j in judgements]
         mask = [int(j.safe) for j in judgements]
         payload = SafeActionsResponse(
@@ -129,7 +131,7 @@ class SimulatorRuntime:
         return Answer(payload.encode(), JSON_MEDIA_TYPE, {"expanded": 1}, n_safe, len(mask) - n_safe)
 
     def _is_safe(self, request: StateIsSafeRequest) -> Answer:
-        judgement = self.lookahead.judge(request.state, request.action)
+        judgement = self.lookahead.judge(request.state, request.action, request.plan)
         payload = IsSafeResponse(
             scenario=self.name, source="expanded", verdict=self._verdict(judgement, request.witness)
         ).model_dump_json()

@@ -262,13 +262,13 @@ class Lookahead:
 
     def _status(self, env: DiscreteCarRacing, action: int) -> int:
         on = 0
-        for w in env.car.wheels:
+        for w in env.vehicle.wheels:
             if w.tiles:
                 on += 1
         if on < self._need:
             return _OFF
         if action == BRAKE:
-            vx, vy = env.car.hull.linearVelocity
+            vx, vy = env.vehicle.hull.linearVelocity
             if vx * vx + vy * vy < self.config.stop_speed**2:
                 return _STOPPED
         return _ON

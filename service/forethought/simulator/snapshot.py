@@ -38,8 +38,15 @@ class TrackMismatchError(InvalidInputError):
     code = "track_mismatch"
 
 
+def _road(env: DiscreteCarRacing) -> list[Any]:
+    road = env.road
+    if road is None:
+        raise InvalidInputError("env", "a DiscreteCarRacing that was reset", "an env never reset")
+    return list(road) if not isinstance(road, list) else road
+
+
 def track_digest(env: DiscreteCarRacing) -> str:
-    """sha256 (16 hex digits) of the track's tiles: (angle, x, y) of each, as float64."""
+    """sha256 (16 hex digits) of the track's tiles: (alpha, beta, x, y) of each, as float64."""
     payload = b"".join(struct.pack("<4d", *tile) for tile in env.track)
     return hashlib.sha256(payload).hexdigest()[:16]
 
@@ -47,10 +54,10 @@ def track_digest(env: DiscreteCarRacing) -> str:
 def track_ref(env: DiscreteCarRacing) -> TrackRef:
     if env.seed_used is None:
         raise InvalidInputError("env", "a DiscreteCarRacing that was reset", "an env never reset")
-    digest = getattr(env, "_forethought_digest", None)
+    digest = env.track_key
     if digest is None or digest[0] != env.seed_used:
         digest = (env.seed_used, track_digest(env))
-        env._forethought_digest = digest
+        env.track_key = digest
     return TrackRef.model_construct(seed=env.seed_used, tiles=len(env.track), digest=digest[1])
 
 
@@ -67,7 +74,7 @@ def _body(body: Any) -> CarBodyState:
 
 def snapshot(env: DiscreteCarRacing) -> CarRacingState:
     """The state of ``env`` (reset, not closed) as a serializable snapshot (no validation cost)."""
-    car = env.car
+    car = env.vehicle
     wheels = [
         CarWheelState.model_construct(
             body=_body(w),
@@ -87,7 +94,7 @@ def snapshot(env: DiscreteCarRacing) -> CarRacingState:
         t=float(env.t),
         reward=float(env.reward),
         prev_reward=float(env.prev_reward),
-        visited=[t.idx for t in env.road if t.road_visited],
+        visited=[t.idx for t in _road(env) if t.road_visited],
         new_lap=bool(env.new_lap),
         hull=_body(car.hull),
         wheels=wheels,
@@ -139,7 +146,7 @@ def restore(env: DiscreteCarRacing, state: CarRacingState) -> None:
             digest is not what its seed builds.
     """
     check_track(env, state.track)
-    car = env.car
+    car = env.vehicle
     world = env.world
     # 1. Fresh contacts: re-evaluated where the wheels were when Box2D last evaluated them.
     for wheel, wheel_state in zip(car.wheels, state.wheels, strict=True):
@@ -158,7 +165,7 @@ def restore(env: DiscreteCarRacing, state: CarRacingState) -> None:
         wheel.skid_start = None
         wheel.skid_particle = None
     # 3. What the re-evaluation reported to the friction detector, overwritten by the snapshot.
-    road = env.road
+    road = _road(env)
     for wheel, wheel_state in zip(car.wheels, state.wheels, strict=True):
         wheel.tiles = {road[i] for i in wheel_state.tiles}
     visited = set(state.visited)
@@ -172,4 +179,4 @@ def restore(env: DiscreteCarRacing, state: CarRacingState) -> None:
     env.new_lap = state.new_lap
     env.t = state.t
     env.frame = state.frame
-    env.previous_wheel_poses = [tuple(w.previous_pose) for w in state.wheels]
+    env.previous_wheel_poses = [(p[0], p[1], p[2]) for p in (w.previous_pose for w in state.wheels)]

@@ -1,0 +1,227 @@
+"""``forethought experiment car-racing`` and ``forethought bench car-racing``.
+
+The bench measures the shield's decision time per step on the states a shielded sticky random
+policy visits (each uniform random action held 8 frames): in-process (``Lookahead.decide``, the
+policy's action first, lazily) and through the service over HTTP and zenoh (``is-safe`` on the
+policy's action, then ``safe-actions`` when it is unsafe; and the wrapper's path, ``safe-actions``
+every step). It prints p50 and p99 with the lookahead's configuration; nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from forethought.simulator.lookahead import LookaheadConfig
+
+
+def add_lookahead_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("car-racing lookahead")
+    group.add_argument("--horizon-seconds", type=float, default=1.0, help="driving a continuation survives")
+    group.add_argument("--depth", type=int, default=2, help="imagined steps that branch over every action")
+    group.add_argument("--repeat", type=int, default=8, help="frames per imagined step")
+    group.add_argument("--margin", type=int, default=0, help="imagined off track below 1 + margin wheels on")
+    group.add_argument("--max-rollouts", type=int, default=64, help="imagined steps per action before unsafe")
+
+
+def lookahead_config(args: argparse.Namespace) -> LookaheadConfig:
+    from forethought.simulator.lookahead import LookaheadConfig
+
+    return LookaheadConfig(
+        horizon_seconds=args.horizon_seconds,
+        depth=args.depth,
+        repeat=args.repeat,
+        margin=args.margin,
+        max_rollouts=args.max_rollouts,
+    )
+
+
+def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
+    add_lookahead_arguments(parser)
+    parser.add_argument("--out", type=Path, default=Path("results/car_racing"), help="JSON and PNG folder")
+    parser.add_argument("--episodes", type=int, default=20, help="episodes per random policy")
+    parser.add_argument("--a2c-episodes", type=int, default=24, help="shielded A2C episodes (0: none)")
+    parser.add_argument("--quick", action="store_true", help="3 short episodes of each (a smoke run)")
+
+
+def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("car-racing suite (also takes the lookahead options of the experiment)")
+    group.add_argument("--car-episodes", type=int, default=5, help="sticky random episodes in-process")
+    group.add_argument("--car-steps", type=int, default=1000, help="frames per episode")
+    group.add_argument("--car-queries", type=int, default=1000, help="recorded states replayed per transport")
+    group.add_argument("--no-service", action="store_true", help="in-process only")
+    for flag, kind, default, text in (
+        ("--horizon-seconds", float, 1.0, "driving a continuation survives"),
+        ("--depth", int, 2, "imagined steps that branch over every action"),
+        ("--repeat", int, 8, "frames per imagined step"),
+        ("--margin", int, 0, "imagined off track below 1 + margin wheels on"),
+        ("--max-rollouts", int, 64, "imagined steps per action before unsafe"),
+    ):
+        group.add_argument(flag, type=kind, default=default, help=text)
+
+
+def run_experiment_command(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from forethought.simulator.a2c_pixels import A2CConfig
+    from forethought.simulator.experiment import STICKY, UNIFORM, plot, run_experiment
+
+    sticky, uniform = replace(STICKY, episodes=args.episodes), replace(UNIFORM, episodes=args.episodes)
+    a2c = A2CConfig(episodes=args.a2c_episodes) if args.a2c_episodes else None
+    if args.quick:
+        sticky, uniform = replace(sticky, episodes=3, steps=300), replace(uniform, episodes=3, steps=300)
+        a2c = A2CConfig(episodes=2, episode_frames=200) if a2c else None
+    report = run_experiment(
+        lookahead_config(args), (sticky, uniform), a2c, log=lambda m: print(m, file=sys.stderr)
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "figures.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    plot(report, args.out / "off_track_frames.png")
+    print(f"wrote {args.out / 'figures.json'} and {args.out / 'off_track_frames.png'}")
+    return 0
+
+
+def _scenario_file(folder: Path, args: argparse.Namespace) -> Path:
+    model = {
+        "kind": "simulator",
+        "horizon_seconds": args.horizon_seconds,
+        "depth": args.depth,
+        "repeat": args.repeat,
+        "margin": args.margin,
+        "max_rollouts": args.max_rollouts,
+    }
+    spec = {
+        "name": "car-racing",
+        "world": "forethought/CarRacing-Discrete-v0",
+        "model": model,
+        "baselines": [{"kind": "unsafe", "states": {"kind": "named", "name": "off_track"}}],
+    }
+    path = folder / "car_racing.json"
+    path.write_text(json.dumps({"scenarios": [spec]}), encoding="utf-8")
+    return path
+
+
+def run_bench(args: argparse.Namespace, log: Any) -> dict[str, Any]:
+    import numpy as np
+
+    from forethought.envs.car_racing import DiscreteCarRacing
+    from forethought.simulator.experiment import percentiles
+    from forethought.simulator.lookahead import Lookahead
+
+    config = lookahead_config(args)
+    lookahead = Lookahead(config)
+    recorded: list[tuple[Any, int, tuple[int, ...] | None]] = []
+    decide_ms: list[float] = []
+    off = 0
+    for episode in range(args.car_episodes):
+        env = DiscreteCarRacing(observation="state", max_steps=None)
+        env.reset(seed=1000 + episode)
+        lookahead.tracks.check(env.snapshot().track)  # the world is built before timing
+        rng = np.random.default_rng(episode)
+        plan: tuple[int, ...] | None = None
+        wanted = 0
+        for t in range(args.car_steps):
+            if t % 8 == 0:
+                wanted = int(rng.integers(5))
+            state = env.snapshot()
+            started = time.perf_counter()
+            decision = lookahead.decide(state, wanted, plan)
+            decide_ms.append((time.perf_counter() - started) * 1e3)
+            recorded.append((state, wanted, plan))
+            chosen = next((j for j in decision.judgements if j.action == decision.action), None)
+            plan = chosen.witness if chosen is not None and chosen.safe else None
+            env.step(decision.action)
+            off += int(env.off_track)
+        log(f"in-process: episode {episode + 1}/{args.car_episodes} done")
+    report: dict[str, Any] = {
+        "lookahead": {"depth": config.depth, "repeat": config.repeat, "margin": config.margin,
+                      "horizon_seconds": config.horizon_seconds, "max_rollouts": config.max_rollouts},
+        "in_process": {"decide_ms": percentiles(decide_ms), "off_track_frames": off},
+    }  # fmt: skip
+    rng = np.random.default_rng(0)
+    sample = [recorded[i] for i in rng.choice(len(recorded), min(args.car_queries, len(recorded)), False)]
+    masks_ms = []
+    for state, _, plan in sample[: max(1, len(sample) // 4)]:
+        started = time.perf_counter()
+        lookahead.judge_all(state, plan=plan)
+        masks_ms.append((time.perf_counter() - started) * 1e3)
+    report["in_process"]["safe_mask_ms"] = percentiles(masks_ms)
+    if not args.no_service:
+        report["service"] = _bench_service(args, sample, log)
+    return report
+
+
+def _bench_service(args: argparse.Namespace, sample: list[Any], log: Any) -> dict[str, Any]:
+    from forethought.service.bench import free_port, start, wait_http
+    from forethought.simulator.experiment import percentiles
+    from forethought_client import Client
+
+    folder = Path(tempfile.mkdtemp(prefix="forethought-car-bench-"))
+    http_port, zenoh_port = free_port(), free_port()
+    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
+    serve = [sys.executable, "-m", "forethought.cli.main", "serve", "--port", str(http_port)]
+    serve += ["--zenoh-listen", endpoint, "--no-defaults", "--scenarios", str(_scenario_file(folder, args))]
+    service = start("service", serve, folder, {"FORETHOUGHT_LOG_LEVEL": "warning"})
+    out: dict[str, Any] = {}
+    try:
+        wait_http(http_port, "/readyz", 120.0, service)
+        clients = {"http": Client(f"http://127.0.0.1:{http_port}"), "zenoh": Client.zenoh([endpoint])}
+        try:
+            for name, client in clients.items():
+                client.safe_actions_state("car-racing", sample[0][0])  # warm: the track's world
+                decide_ms, mask_ms = [], []
+                for state, wanted, plan in sample:
+                    started = time.perf_counter()
+                    verdict = client.is_safe_state("car-racing", state, wanted, plan=plan)
+                    if not verdict.verdict.safe:
+                        client.safe_actions_state("car-racing", state, plan=plan)
+                    decide_ms.append((time.perf_counter() - started) * 1e3)
+                for state, _, plan in sample[: max(1, len(sample) // 4)]:
+                    started = time.perf_counter()
+                    client.safe_actions_state("car-racing", state, plan=plan)
+                    mask_ms.append((time.perf_counter() - started) * 1e3)
+                out[name] = {"decide_ms": percentiles(decide_ms), "safe_mask_ms": percentiles(mask_ms)}
+                log(f"{name}: {len(sample)} decisions replayed")
+        finally:
+            for client in clients.values():
+                client.close()
+    finally:
+        service.stop()
+    return out
+
+
+def format_bench(report: dict[str, Any]) -> str:
+    config = report["lookahead"]
+    lines = [
+        f"car-racing bench: depth {config['depth']}, repeat {config['repeat']}, margin {config['margin']}, "
+        f"horizon {config['horizon_seconds']} s, max rollouts {config['max_rollouts']}",
+        f"{'path':<34}{'p50 ms':>10}{'p99 ms':>10}{'max ms':>10}{'n':>8}",
+    ]
+    rows = [
+        ("in-process decide (policy first)", report["in_process"]["decide_ms"]),
+        ("in-process safe mask (5 actions)", report["in_process"]["safe_mask_ms"]),
+    ]
+    for name, figures in report.get("service", {}).items():
+        rows.append((f"{name}: is-safe, mask if unsafe", figures["decide_ms"]))
+        rows.append((f"{name}: safe-actions (wrapper)", figures["safe_mask_ms"]))
+    for label, f in rows:
+        lines.append(f"{label:<34}{f['p50']:>10.2f}{f['p99']:>10.2f}{f['max']:>10.1f}{f['count']:>8}")
+    target = report["in_process"]["decide_ms"]
+    ok = target["p50"] <= 5.0 and target["p99"] <= 25.0
+    lines.append(
+        f"in-process target p50 <= 5 ms and p99 <= 25 ms: {'met' if ok else 'NOT met'}; "
+        f"off-track frames while recording: {report['in_process']['off_track_frames']}"
+    )
+    return "\n".join(lines)
+
+
+def run_bench_command(args: argparse.Namespace) -> int:
+    report = run_bench(args, lambda m: print(m, file=sys.stderr))
+    print(json.dumps(report, indent=2) if args.json else format_bench(report))
+    return 0
