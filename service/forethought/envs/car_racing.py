@@ -150,7 +150,7 @@ class DiscreteCarRacing(CarRacing):
             raise InvalidInputError("max_steps", "a positive int or None", max_steps)
         super().__init__(render_mode=None, lap_complete_percent=lap_complete_percent, continuous=False)
         self.world.warmStarting = False
-        self.world.allowSleeping = False
+        self.world.SetAllowSleeping(False)  # pybox2d's allowSleeping attribute is not the flag
         self.observation = observation
         self.max_steps = max_steps
         self.frame = 0

@@ -34,6 +34,7 @@ STATUS: dict[str, int] = {
     "batch_too_large": 413,
     "unsupported_encoding": 415,
     "unknown_state": 422,
+    "track_mismatch": 422,
     "graph_build": 422,
     "configuration": 422,
     "scenario_not_ready": 503,
