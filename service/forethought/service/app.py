@@ -252,6 +252,8 @@ _SCHEMA_MODELS = (
     wire.SafeActionsBatchResponse,
     wire.IsSafeBatchRequest,
     wire.IsSafeBatchResponse,
+    wire.StateSafeActionsRequest,
+    wire.StateIsSafeRequest,
     wire.ScenarioSpec,
     wire.ScenarioDescription,
     wire.ScenarioList,

@@ -43,9 +43,11 @@ class A2CConfig:
     max_grad_norm: float = 0.5
     reward_scale: float = 0.1
     """Rewards are scaled by this before the returns (a tile is worth 1000/N, about 3.6)."""
+    normalize_advantages: bool = True
     seed: int = 0
     track_seed: int = 2000
-    """Episode i runs on the track of seed track_seed + i."""
+    tracks: int = 1
+    """Episode i runs on the track of seed track_seed + i % tracks (1: one track, learnt by heart)."""
 
 
 class PixelPolicy(nn.Module):
@@ -102,7 +104,7 @@ def train_shielded_a2c(
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
     records: list[EpisodeRecord] = []
     for episode in range(config.episodes):
-        seed = config.track_seed + episode
+        seed = config.track_seed + episode % config.tracks
         env = DiscreteCarRacing(observation="state", max_steps=None)
         env.reset(seed=seed)
         record = EpisodeRecord(seed, 0, len(env.track), 0, 0.0, 0, 0, 0.0)
@@ -155,8 +157,11 @@ def train_shielded_a2c(
             logits, values = net(torch.as_tensor(np.stack(batch_obs)))  # (T, A), (T,)
             dist = torch.distributions.Categorical(logits=logits)
             actions_t = torch.as_tensor(batch_actions)
-            advantages = torch.as_tensor(returns, dtype=torch.float32) - values
-            policy_loss = -(dist.log_prob(actions_t) * advantages.detach()).mean()
+            advantages = torch.as_tensor(returns, dtype=torch.float32) - values  # (T,)
+            weights = advantages.detach()
+            if config.normalize_advantages and len(weights) > 1:
+                weights = (weights - weights.mean()) / (weights.std() + 1e-8)
+            policy_loss = -(dist.log_prob(actions_t) * weights).mean()
             value_loss = advantages.pow(2).mean()
             loss = policy_loss + config.value_coef * value_loss - config.entropy_coef * dist.entropy().mean()
             optimizer.zero_grad()
