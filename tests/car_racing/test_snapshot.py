@@ -67,6 +67,7 @@ def test_restore_fidelity_against_an_exact_copy() -> None:
     assert went_off >= 100, "the sample must contain trajectories that leave the track"
     assert rate >= 0.999
     assert same_frame / pairs >= 0.999
+    assert identical == pairs  # and in fact every restored trajectory is the exact one
 
 
 def test_restore_makes_box2d_contacts_fresh() -> None:

@@ -2,13 +2,15 @@
 physics-only step for imagination.
 
 :class:`DiscreteCarRacing` subclasses gymnasium's ``CarRacing`` (``continuous=False``: noop, left,
-right, gas, brake) and changes three things, each for the simulator-backed world model:
+right, gas, brake) and changes these things, each for the simulator-backed world model:
 
 * **The state lives in the bodies.** The Box2D world runs without warm starting and without
   sleeping. With warm starting, the four wheel joints carry accumulated impulses from step to step
   that no Box2D API reads or writes; with sleeping, each body carries a sleep timer. Both would be
   hidden state that a snapshot cannot restore. With 180 velocity iterations per step the
   difference in driving is invisible.
+* **The hull's centre of mass is at its origin** (0.08 units from gymnasium's, mass and central
+  inertia kept), so that a snapshot's hull is placed bit-exactly (``_centre_hull``).
 * **No penalty for leaving the track** (or the playfield): the reward is gymnasium's track reward
   (+1000/N per new tile, -0.1 per frame). Safety is the shield's business, not the reward's.
 * **A physics-only step.** :meth:`DiscreteCarRacing.physics_step` computes exactly what
@@ -80,6 +82,21 @@ _BRAKE_FORCE = 15
 def _sign(x: float) -> float:
     """np.sign on a float (0.0 for both zeros), without numpy's per-call cost."""
     return 1.0 if x > 0 else -1.0 if x < 0 else 0.0
+
+
+def _centre_hull(car: Car) -> None:
+    """Put the hull's centre of mass at its origin (0.08 units behind gymnasium's), keeping its
+    mass and its inertia about the centre of mass.
+
+    Box2D integrates the centre of mass, and the only way to place a body, ``SetTransform``,
+    derives it from the origin in float32 (origin + R * local centre): for some states no origin
+    gives the integrated centre back bit for bit. With the centre at the origin, it is the origin.
+    """
+    data = car.hull.massData
+    (lx, ly), mass = data.center, data.mass
+    data.I = data.I - mass * (lx * lx + ly * ly)
+    data.center = (0.0, 0.0)
+    car.hull.massData = data
 
 
 def car_physics_step(car: Car, dt: float) -> None:
@@ -261,7 +278,8 @@ class DiscreteCarRacing(CarRacing):
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         """One step. Pixels: gymnasium's own ``CarRacing.step`` (the reference the physics-only step
         is tested against); ``observation="state"``: :meth:`physics_step` and a state vector."""
-        if action is None:  # gymnasium's reset takes one step without an action
+        if action is None:  # gymnasium's reset takes one step without an action, the car new
+            _centre_hull(self.vehicle)
             self._record_wheel_poses()
             super().step(None)  # type: ignore[arg-type]
             return self.state, 0.0, False, False, {}

@@ -35,6 +35,9 @@ __all__ = ["PROMISING_ORDER", "Judgement", "Lookahead", "LookaheadConfig", "Look
 PROMISING_ORDER = (BRAKE, LEFT, RIGHT, NOOP, GAS)
 """The order continuations are tried in: braking first."""
 
+STOP_SPIN = 0.01
+"""Radians per second under which a body counts as not turning (with ``stop_speed``: parked)."""
+
 SETTLE_FRAMES = 3
 """Frames a (nearly) stopped car keeps braking, still on the track, before it counts as parked."""
 
@@ -51,7 +54,8 @@ class LookaheadConfig:
         repeat: frames per imagined step.
         margin: imagined off track when fewer than 1 + margin wheels touch the road.
         max_rollouts: imagined steps tried per action before giving up (unsafe).
-        stop_speed: below this speed, braking on the track, a continuation has stopped for good.
+        stop_speed: below this speed (every body, and each turning under STOP_SPIN), braking on
+            the track, a continuation has stopped for good.
         order: the order actions are tried in, at every level.
     """
 
@@ -267,11 +271,20 @@ class Lookahead:
                 on += 1
         if on < self._need:
             return _OFF
-        if action == BRAKE:
-            vx, vy = env.vehicle.hull.linearVelocity
-            if vx * vx + vy * vy < self.config.stop_speed**2:
-                return _STOPPED
+        if action == BRAKE and self._parked(env):
+            return _STOPPED
         return _ON
+
+    def _parked(self, env: DiscreteCarRacing) -> bool:
+        """Every body nearly still: hull and wheels (a front wheel turning back to straight, even on a
+        car at rest, sweeps its polygon off a tile's edge)."""
+        car = env.vehicle
+        limit = self.config.stop_speed**2
+        for body in (car.hull, *car.wheels):
+            vx, vy = body.linearVelocity
+            if vx * vx + vy * vy >= limit or abs(body.angularVelocity) >= STOP_SPIN:
+                return False
+        return True
 
     def _frame(self, env: DiscreteCarRacing, action: int) -> tuple[int, bool]:
         _, terminated, _, _ = env.physics_step(action)
