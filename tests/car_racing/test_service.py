@@ -22,13 +22,13 @@ from fastapi.testclient import TestClient
 
 from forethought.envs.car_racing import BRAKE, GAS
 from forethought.service.app import create_app
-from forethought.service.scenarios import DEFAULTS_DIR
+from forethought.service.scenarios import DEFAULTS_DIR, load_scenario_file
 from forethought.service.settings import ServiceSettings
 from forethought.service.zenoh_adapter import session_config
 from forethought.simulator import Lookahead, LookaheadConfig
 from forethought_client import Client, Shield
 from forethought_client.errors import RequestRejectedError
-from forethought_client.wire import CarRacingState, SafeActionsResponse
+from forethought_client.wire import CarRacingState, SafeActionsResponse, SimulatorModel
 
 from .conftest import drive, sticky_actions
 
@@ -62,9 +62,9 @@ def test_safe_actions_match_the_core(http: TestClient) -> None:
     assert reply.status_code == 200, reply.text
     answer = SafeActionsResponse.model_validate_json(reply.content)
     assert answer.source == "expanded" and len(answer.safe_mask) == 5
-    expected = Lookahead(LookaheadConfig(horizon_seconds=1.0, depth=2, repeat=8)).judge_all(
-        CarRacingState.model_validate(state)
-    )
+    model = load_scenario_file(SCENARIO_FILE)[0].model
+    assert isinstance(model, SimulatorModel)
+    expected = Lookahead(LookaheadConfig.of(model)).judge_all(CarRacingState.model_validate(state))
     assert answer.safe_mask == [int(j.safe) for j in expected]
     for verdict, judgement in zip(answer.actions, expected, strict=True):
         assert verdict.reason == judgement.reason

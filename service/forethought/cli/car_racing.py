@@ -27,7 +27,7 @@ def add_lookahead_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--depth", type=int, default=2, help="imagined steps that branch over every action")
     group.add_argument("--repeat", type=int, default=8, help="frames per imagined step")
     group.add_argument("--margin", type=int, default=0, help="imagined off track below 1 + margin wheels on")
-    group.add_argument("--max-rollouts", type=int, default=64, help="imagined steps per action before unsafe")
+    group.add_argument("--max-rollouts", type=int, default=16, help="imagined steps per action before unsafe")
 
 
 def lookahead_config(args: argparse.Namespace) -> LookaheadConfig:
@@ -61,7 +61,7 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
         ("--depth", int, 2, "imagined steps that branch over every action"),
         ("--repeat", int, 8, "frames per imagined step"),
         ("--margin", int, 0, "imagined off track below 1 + margin wheels on"),
-        ("--max-rollouts", int, 64, "imagined steps per action before unsafe"),
+        ("--max-rollouts", int, 16, "imagined steps per action before unsafe"),
     ):
         group.add_argument(flag, type=kind, default=default, help=text)
 

@@ -37,7 +37,7 @@ class A2CConfig:
     n_steps: int = 16
     """Agent decisions per update (n-step returns)."""
     gamma: float = 0.99
-    learning_rate: float = 7e-4
+    learning_rate: float = 5e-4
     entropy_coef: float = 0.01
     value_coef: float = 0.5
     max_grad_norm: float = 0.5
