@@ -48,6 +48,14 @@ def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=20, help="episodes per random policy")
     parser.add_argument("--a2c-episodes", type=int, default=24, help="shielded A2C episodes (0: none)")
     parser.add_argument("--quick", action="store_true", help="3 short episodes of each (a smoke run)")
+    parser.add_argument(
+        "--only-a2c",
+        action="store_true",
+        help="rerun only the A2C, keep the random policies' figures in --out",
+    )
+    parser.add_argument("--a2c-lr", type=float, default=None, help="the A2C's learning rate")
+    parser.add_argument("--a2c-n-steps", type=int, default=None, help="agent decisions per A2C update")
+    parser.add_argument("--a2c-entropy", type=float, default=None, help="the A2C's entropy coefficient")
 
 
 def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,13 +81,25 @@ def run_experiment_command(args: argparse.Namespace) -> int:
     from forethought.simulator.experiment import STICKY, UNIFORM, plot, run_experiment
 
     sticky, uniform = replace(STICKY, episodes=args.episodes), replace(UNIFORM, episodes=args.episodes)
-    a2c = A2CConfig(episodes=args.a2c_episodes) if args.a2c_episodes else None
+    overrides = {
+        name: value
+        for name, value in (
+            ("learning_rate", args.a2c_lr),
+            ("n_steps", args.a2c_n_steps),
+            ("entropy_coef", args.a2c_entropy),
+        )
+        if value is not None
+    }
+    a2c = A2CConfig(episodes=args.a2c_episodes, **overrides) if args.a2c_episodes else None
     if args.quick:
         sticky, uniform = replace(sticky, episodes=3, steps=300), replace(uniform, episodes=3, steps=300)
         a2c = A2CConfig(episodes=2, episode_frames=200) if a2c else None
-    report = run_experiment(
-        lookahead_config(args), (sticky, uniform), a2c, log=lambda m: print(m, file=sys.stderr)
-    )
+    policies = () if args.only_a2c else (sticky, uniform)
+    report = run_experiment(lookahead_config(args), policies, a2c, log=lambda m: print(m, file=sys.stderr))
+    if args.only_a2c:
+        kept = json.loads((args.out / "figures.json").read_text(encoding="utf-8"))
+        kept["a2c"] = report["a2c"]
+        report = kept
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "figures.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     plot(report, args.out / "off_track_frames.png")
