@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -138,7 +139,8 @@ def run_bench(args: argparse.Namespace, log: Any) -> dict[str, Any]:
     lookahead = Lookahead(config)
     recorded: list[tuple[Any, int, tuple[int, ...] | None]] = []
     decide_ms: list[float] = []
-    off = 0
+    decide_cpu_ms: list[float] = []  # CPU time of the deciding thread: what the decision costs on a
+    off = 0  # shared machine, where the wall clock also counts other processes' turns
     for episode in range(args.car_episodes):
         env = DiscreteCarRacing(observation="state", max_steps=None)
         env.reset(seed=1000 + episode)
@@ -150,9 +152,10 @@ def run_bench(args: argparse.Namespace, log: Any) -> dict[str, Any]:
             if t % 8 == 0:
                 wanted = int(rng.integers(5))
             state = env.snapshot()
-            started = time.perf_counter()
+            started, cpu = time.perf_counter(), time.thread_time()
             decision = lookahead.decide(state, wanted, plan)
             decide_ms.append((time.perf_counter() - started) * 1e3)
+            decide_cpu_ms.append((time.thread_time() - cpu) * 1e3)
             recorded.append((state, wanted, plan))
             chosen = next((j for j in decision.judgements if j.action == decision.action), None)
             plan = chosen.witness if chosen is not None and chosen.safe else None
@@ -162,7 +165,8 @@ def run_bench(args: argparse.Namespace, log: Any) -> dict[str, Any]:
     report: dict[str, Any] = {
         "lookahead": {"depth": config.depth, "repeat": config.repeat, "margin": config.margin,
                       "horizon_seconds": config.horizon_seconds, "max_rollouts": config.max_rollouts},
-        "in_process": {"decide_ms": percentiles(decide_ms), "off_track_frames": off},
+        "in_process": {"decide_ms": percentiles(decide_ms), "decide_cpu_ms": percentiles(decide_cpu_ms),
+                       "off_track_frames": off, "load_average": os.getloadavg()[0]},
     }  # fmt: skip
     rng = np.random.default_rng(0)
     sample = [recorded[i] for i in rng.choice(len(recorded), min(args.car_queries, len(recorded)), False)]
@@ -225,6 +229,7 @@ def format_bench(report: dict[str, Any]) -> str:
     ]
     rows = [
         ("in-process decide (policy first)", report["in_process"]["decide_ms"]),
+        ("  the same, CPU time of the thread", report["in_process"]["decide_cpu_ms"]),
         ("in-process safe mask (5 actions)", report["in_process"]["safe_mask_ms"]),
     ]
     for name, figures in report.get("service", {}).items():
@@ -232,11 +237,14 @@ def format_bench(report: dict[str, Any]) -> str:
         rows.append((f"{name}: safe-actions (wrapper)", figures["safe_mask_ms"]))
     for label, f in rows:
         lines.append(f"{label:<34}{f['p50']:>10.2f}{f['p99']:>10.2f}{f['max']:>10.1f}{f['count']:>8}")
-    target = report["in_process"]["decide_ms"]
-    ok = target["p50"] <= 5.0 and target["p99"] <= 25.0
+    for what in ("decide_ms", "decide_cpu_ms"):
+        target = report["in_process"][what]
+        ok = target["p50"] <= 5.0 and target["p99"] <= 25.0
+        lines.append(f"in-process target p50 <= 5 ms and p99 <= 25 ms ({what}): {'met' if ok else 'NOT met'}")
     lines.append(
-        f"in-process target p50 <= 5 ms and p99 <= 25 ms: {'met' if ok else 'NOT met'}; "
-        f"off-track frames while recording: {report['in_process']['off_track_frames']}"
+        f"off-track frames while recording: {report['in_process']['off_track_frames']}; "
+        f"load average at the end of the in-process run: {report['in_process']['load_average']:.1f} "
+        f"on {os.cpu_count()} cores"
     )
     return "\n".join(lines)
 
