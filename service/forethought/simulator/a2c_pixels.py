@@ -3,9 +3,9 @@
 Readable top to bottom (cleanrl's style): hyperparameters in a dataclass, the network, the loop.
 The agent sees one grayscale 48x48 frame (the 96x96 observation, every other pixel) and picks
 one of the 5 actions every ``frame_skip`` frames; every frame goes through the shield, which
-replaces an unsafe action (the agent is trained on the action it chose: the shield is part of
-the environment). Only the frames the agent sees are rendered; the others are physics-only
-steps (the same dynamics, see :mod:`forethought.envs.car_racing`).
+replaces an unsafe action. The policy learns from the decisions whose action ran
+(``skip_overridden``); the value, from all. Only the frames the agent sees are rendered; the
+others are physics-only steps (the same dynamics, see :mod:`forethought.envs.car_racing`).
 """
 
 from __future__ import annotations
@@ -44,6 +44,10 @@ class A2CConfig:
     reward_scale: float = 0.1
     """Rewards are scaled by this before the returns (a tile is worth 1000/N, about 3.6)."""
     normalize_advantages: bool = True
+    skip_overridden: bool = True
+    """Leave out of the policy loss the decisions the shield overrode (in any of their frames): the
+    agent's action did not run, so its advantage says nothing about it (the value loss keeps them).
+    Blaming gas for the shield's braking teaches the agent to stop driving."""
     seed: int = 0
     track_seed: int = 2000
     tracks: int = 1
@@ -115,12 +119,14 @@ def train_shielded_a2c(
         done = False
         while not done:
             batch_obs, batch_actions, batch_rewards, batch_dones = [], [], [], []
+            batch_kept: list[bool] = []
             for _ in range(config.n_steps):
                 with torch.no_grad():
                     logits, _ = net(torch.as_tensor(obs[None]))
                 probs = torch.softmax(logits, -1)[0].numpy().astype(np.float64)
                 action = int(rng.choice(len(probs), p=probs / probs.sum()))
                 reward = 0.0
+                overridden = False
                 for _ in range(config.frame_skip):
                     started = time.perf_counter()
                     decision = lookahead.decide(snapshot(env), action, plan)
@@ -128,6 +134,7 @@ def train_shielded_a2c(
                     chosen = next((j for j in decision.judgements if j.action == decision.action), None)
                     plan = chosen.witness if chosen is not None and chosen.safe else None
                     record.interventions += int(decision.intervened)
+                    overridden = overridden or decision.intervened
                     record.no_safe_action += int(decision.outcome == "no_safe_action")
                     _, r, terminated, _, _ = env.step(decision.action)
                     reward += r
@@ -142,6 +149,7 @@ def train_shielded_a2c(
                 batch_actions.append(action)
                 batch_rewards.append(reward * config.reward_scale)
                 batch_dones.append(done)
+                batch_kept.append(not (config.skip_overridden and overridden))
                 obs = _frame(env)
                 if done:
                     break
@@ -161,7 +169,8 @@ def train_shielded_a2c(
             weights = advantages.detach()
             if config.normalize_advantages and len(weights) > 1:
                 weights = (weights - weights.mean()) / (weights.std() + 1e-8)
-            policy_loss = -(dist.log_prob(actions_t) * weights).mean()
+            kept = torch.as_tensor(batch_kept, dtype=torch.float32)  # (T,) 1 where the action ran
+            policy_loss = -(dist.log_prob(actions_t) * weights * kept).sum() / kept.sum().clamp(min=1.0)
             value_loss = advantages.pow(2).mean()
             loss = policy_loss + config.value_coef * value_loss - config.entropy_coef * dist.entropy().mean()
             optimizer.zero_grad()

@@ -38,6 +38,9 @@ PROMISING_ORDER = (BRAKE, LEFT, RIGHT, NOOP, GAS)
 STOP_SPIN = 0.01
 """Radians per second under which a body counts as not turning (with ``stop_speed``: parked)."""
 
+PARKED_WHEELS = 2
+"""Wheels on the road a stopped car needs to count as parked for good."""
+
 SETTLE_FRAMES = 3
 """Frames a (nearly) stopped car keeps braking, still on the track, before it counts as parked."""
 
@@ -271,7 +274,10 @@ class Lookahead:
                 on += 1
         if on < self._need:
             return _OFF
-        if action == BRAKE and self._parked(env):
+        # Parked for good only with two wheels on the road: a car at rest with one wheel on a
+        # tile's very edge still creeps (the front wheels straighten, the last speed decays), so
+        # it keeps braking to the horizon instead.
+        if action == BRAKE and on >= PARKED_WHEELS and self._parked(env):
             return _STOPPED
         return _ON
 
