@@ -50,6 +50,7 @@ from forethought_client.wire import (
     NEXT_MASKS_MEDIA_TYPE,
     PROBLEM_MEDIA_TYPE,
     SCENARIO_NAME_PATTERN,
+    CarRacingState,
     IsSafeBatchResponse,
     IsSafeResponse,
     Problem,
@@ -57,6 +58,8 @@ from forethought_client.wire import (
     SafeActionsResponse,
     ScenarioDescription,
     ScenarioList,
+    StateIsSafeRequest,
+    StateSafeActionsRequest,
     WireFormatError,
     decode_masks,
     decode_masks_next,
@@ -137,6 +140,22 @@ def _action(action: Any, field: str = "action") -> int:
     ):
         raise InvalidInputError(field, "an int action in [0, 255]", action)
     return int(action)
+
+
+def check_state(state: Any, field: str = "state") -> CarRacingState:
+    """A simulator scenario's state (a CarRacingState or its JSON-like dict), or InvalidInputError."""
+    if isinstance(state, CarRacingState):
+        return state
+    try:
+        return CarRacingState.model_validate(state)
+    except ValidationError as exc:
+        first = exc.errors(include_url=False)[0]
+        where = ".".join(str(p) for p in (field, *first["loc"]))
+        raise InvalidInputError(where, str(first["msg"]), first.get("input")) from exc
+
+
+def _plan(plan: Sequence[int] | None) -> list[int] | None:
+    return None if plan is None else [_action(a, f"plan.{i}") for i, a in enumerate(plan)]
 
 
 _JSON = json.JSONEncoder(separators=(",", ":"))
@@ -242,6 +261,24 @@ class _ClientBase:
         extra = ',"witness":true' if witness else ""
         body = f'{{"board":{_board_json(check_board(board))},"action":{_action(action)}{extra}}}'
         return Request("is-safe", _scenario(scenario), body.encode()), _read_is_safe
+
+    def _build_safe_actions_state(
+        self, scenario: str, state: Any, witness: bool, plan: Sequence[int] | None = None
+    ) -> tuple[Request, Callable[[Response], SafeActionsResponse]]:
+        body = StateSafeActionsRequest.model_construct(
+            state=check_state(state), witness=witness, plan=_plan(plan)
+        )
+        request = Request("safe-actions", _scenario(scenario), body.model_dump_json().encode())
+        return request, _read_safe_actions
+
+    def _build_is_safe_state(
+        self, scenario: str, state: Any, action: int, witness: bool, plan: Sequence[int] | None = None
+    ) -> tuple[Request, Callable[[Response], IsSafeResponse]]:
+        body = StateIsSafeRequest.model_construct(
+            state=check_state(state), action=_action(action), witness=witness, plan=_plan(plan)
+        )
+        request = Request("is-safe", _scenario(scenario), body.model_dump_json().encode())
+        return request, _read_is_safe
 
     def _build_safe_actions_batch(
         self, scenario: str, boards: ArrayLike, witness: bool
@@ -386,6 +423,30 @@ class Client(_ClientBase):
         """The verdict on ``action`` in ``board``."""
         return self._send(*self._build_is_safe(scenario, board, action, witness))
 
+    def safe_actions_state(
+        self,
+        scenario: str,
+        state: CarRacingState | dict[str, Any],
+        *,
+        witness: bool = False,
+        plan: Sequence[int] | None = None,
+    ) -> SafeActionsResponse:
+        """Verdicts on every action in a simulator scenario's ``state`` (e.g. car racing);
+        ``plan``: the witness of the action taken into it (see ``StateSafeActionsRequest``)."""
+        return self._send(*self._build_safe_actions_state(scenario, state, witness, plan))
+
+    def is_safe_state(
+        self,
+        scenario: str,
+        state: CarRacingState | dict[str, Any],
+        action: int,
+        *,
+        witness: bool = False,
+        plan: Sequence[int] | None = None,
+    ) -> IsSafeResponse:
+        """The verdict on ``action`` in a simulator scenario's ``state``."""
+        return self._send(*self._build_is_safe_state(scenario, state, action, witness, plan))
+
     def safe_actions_batch(
         self, scenario: str, boards: ArrayLike, *, witness: bool = False
     ) -> SafeActionsBatchResponse:
@@ -471,6 +532,27 @@ class AsyncClient(_ClientBase):
         self, scenario: str, board: ArrayLike, action: int, *, witness: bool = False
     ) -> IsSafeResponse:
         return await self._send(*self._build_is_safe(scenario, board, action, witness))
+
+    async def safe_actions_state(
+        self,
+        scenario: str,
+        state: CarRacingState | dict[str, Any],
+        *,
+        witness: bool = False,
+        plan: Sequence[int] | None = None,
+    ) -> SafeActionsResponse:
+        return await self._send(*self._build_safe_actions_state(scenario, state, witness, plan))
+
+    async def is_safe_state(
+        self,
+        scenario: str,
+        state: CarRacingState | dict[str, Any],
+        action: int,
+        *,
+        witness: bool = False,
+        plan: Sequence[int] | None = None,
+    ) -> IsSafeResponse:
+        return await self._send(*self._build_is_safe_state(scenario, state, action, witness, plan))
 
     async def safe_actions_batch(
         self, scenario: str, boards: ArrayLike, *, witness: bool = False
