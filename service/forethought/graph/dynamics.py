@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from forethought.data.dataset import TransitionDataset
 from forethought.envs.base import GridWorldEnv
+from forethought.graph.packing import BoardCodec, BoardIndex
 
 
 class PredictionLike(Protocol):
@@ -74,30 +75,46 @@ class ExactDynamics:
 
 
 class ObservedTransitions:
-    """Real transitions keyed by (board bytes, action): looked up before any prediction."""
+    """Real transitions keyed by (board, action): looked up before any prediction.
+
+    The distinct observed boards are packed and hashed (:class:`BoardIndex`); a (boards,
+    actions) table gives the row of each observed pair, so a batch is looked up in one
+    vectorized pass, however many millions of pairs the explorers saw.
+    """
 
     def __init__(self, dataset: TransitionDataset) -> None:
         distinct = dataset.distinct()
-        flat = np.ascontiguousarray(distinct.obs).reshape(len(distinct), -1)
-        self._row: dict[tuple[bytes, int], int] = {
-            (flat[i].tobytes(), int(distinct.actions[i])): i for i in range(len(distinct))
-        }
         self._data = distinct
+        n = len(distinct)
+        obs = np.ascontiguousarray(distinct.obs, dtype=np.uint8)
+        top = int(max(obs.max(initial=0), np.asarray(distinct.next_obs).max(initial=0))) + 1
+        self._codec = BoardCodec.for_values(tuple(obs.shape[1:]), top)
+        self._n_actions = int(np.asarray(distinct.actions).max(initial=-1)) + 1
+        packed = self._codec.pack(obs) if n else np.zeros((0, self._codec.n_words), np.uint64)
+        index = BoardIndex(self._codec, np.empty((n, self._codec.n_words), np.uint64), 0)
+        board_ids, _ = index.insert_packed(packed, np.ones(n, bool), n)
+        self._index = index
+        self._row = np.full((index.n, max(1, self._n_actions)), -1, dtype=np.int64)
+        self._row[board_ids, np.asarray(distinct.actions, dtype=np.int64)] = np.arange(n)
+        self._count = n
 
     def __len__(self) -> int:
-        return len(self._row)
+        return self._count
 
     def lookup(
         self, obs: NDArray[np.uint8], actions: NDArray[np.int64]
     ) -> tuple[NDArray[np.bool_], Transitions]:
         """Which rows were observed, and their outcomes (rows not observed hold zeros)."""
         n = len(obs)
-        flat = np.ascontiguousarray(obs).reshape(n, -1)
-        rows = np.fromiter(
-            (self._row.get((flat[i].tobytes(), int(actions[i])), -1) for i in range(n)),
-            dtype=np.int64,
-            count=n,
-        )
+        rows = np.full(n, -1, dtype=np.int64)
+        if self._count and n:
+            boards = np.asarray(obs, dtype=np.uint8)
+            acts = np.asarray(actions, dtype=np.int64)
+            fits = (boards.reshape(n, -1).max(axis=1) < (1 << self._codec.bits)) & (acts < self._n_actions)
+            ids = np.full(n, -1, dtype=np.int64)
+            ids[fits] = self._index.lookup(boards[fits])
+            hit = ids >= 0
+            rows[hit] = self._row[ids[hit], acts[hit]]
         seen = rows >= 0
         pick = np.where(seen, rows, 0)
         data = self._data

@@ -1,9 +1,18 @@
 """The imagined graph: every state the dynamics reach from a start state, as flat arrays.
 
-Nodes are boards deduplicated by their bytes; edges are stored as one successor per (node,
-action) in an (N, A) int32 array, with per-edge reward, termination, confidence and provenance
-flags. Verdicts read only these arrays. A graph saves to one ``.npz`` (no pickle) whose arrays
-are checked against a sha256 recorded beside them.
+Nodes are boards deduplicated by their bytes, stored packed (:mod:`forethought.graph.packing`)
+and found through an open-addressing hash index, not a Python dict; edges are stored as one
+successor per (node, action) in an (N, A) int32 array, with per-edge reward, termination,
+confidence and provenance flags. Verdicts read only these arrays.
+
+Two file formats, both checked against a sha256 of the arrays recorded beside them:
+
+* ``<name>.npz`` (format 1): one archive, boards unpacked, read into memory (small graphs);
+* a folder (format 2): one ``.npy`` per array, boards packed, plus the hash index; opened by
+  memory mapping (:meth:`ImaginedGraph.open`), so service replicas share one copy of a large
+  graph through the page cache instead of each reading it into its own memory.
+
+The digest is over the arrays with the boards unpacked, so it names the graph, not its storage.
 """
 
 from __future__ import annotations
@@ -11,19 +20,24 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import zipfile
 from dataclasses import dataclass, field
 from enum import IntFlag
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
 from forethought.errors import ArtifactFormatError, ArtifactIntegrityError
+from forethought.graph.packing import EMPTY, BoardCodec, BoardIndex, PackedBoards
 
 NO_SUCCESSOR = -1
 _FORMAT = "forethought.imagined_graph/1"
+_FOLDER_FORMAT = "forethought.imagined_graph/2"
+_EDGE_NAMES = ("successors", "edge_reward", "edge_terminated", "edge_confidence", "edge_flags")
+_NODE_NAMES = ("terminal", "expanded", "depth")
 
 
 class EdgeFlag(IntFlag):
@@ -38,34 +52,45 @@ class EdgeFlag(IntFlag):
     OVER_BUDGET = 32  # the successor was new but the node budget was spent: no successor kept
 
 
-@dataclass
+@dataclass(eq=False)
 class ImaginedGraph:
     """Nodes and edges of an imagined (or exact) rollout. Node 0 is the start state.
 
     Attributes:
-        boards: (N, *obs_shape) uint8, the node states.
+        boards: (N, *obs_shape) the node states, stored packed: indexing unpacks only the rows
+            selected (an (N, *obs_shape) uint8 array given here is packed on construction).
         terminal: (N,) bool, the transition into the node ended the episode (never expanded).
         expanded: (N,) bool, the node's actions were all tried.
         depth: (N,) int32, BFS depth from the start.
         successors: (N, A) int32, next node per action or NO_SUCCESSOR.
-        edge_reward: (N, A) float32, the (predicted) reward of each edge.
+        edge_reward: (N, A) float (float16 in compact builds: rewards are small integers),
+            the (predicted) reward of each edge.
         edge_terminated: (N, A) bool.
-        edge_confidence: (N, A) float32 in [0, 1]; 1 for observed and exact edges.
+        edge_confidence: (N, A) float in [0, 1]; 1 for observed and exact edges. Informative
+            only: the UNCERTAIN flag, set from the full-precision confidence, is what counts.
         edge_flags: (N, A) uint8, :class:`EdgeFlag` bits.
         info: free JSON-able metadata (environment id, model digest, build settings).
     """
 
-    boards: NDArray[np.uint8]
+    boards: PackedBoards
     terminal: NDArray[np.bool_]
     expanded: NDArray[np.bool_]
     depth: NDArray[np.int32]
     successors: NDArray[np.int32]
-    edge_reward: NDArray[np.float32]
+    edge_reward: NDArray[np.floating[Any]]
     edge_terminated: NDArray[np.bool_]
-    edge_confidence: NDArray[np.float32]
+    edge_confidence: NDArray[np.floating[Any]]
     edge_flags: NDArray[np.uint8]
     info: dict[str, Any] = field(default_factory=dict)
-    _index: dict[bytes, int] | None = field(default=None, repr=False, compare=False)
+    _index: BoardIndex | None = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.boards, PackedBoards):
+            self.boards = PackedBoards.of(np.asarray(self.boards, dtype=np.uint8))
+        if isinstance(self._index, dict) or (
+            self._index is not None and self._index.packed is not self.boards.packed
+        ):
+            self._index = None
 
     # -- shape ---------------------------------------------------------------------------------
     @property
@@ -78,7 +103,7 @@ class ImaginedGraph:
 
     @property
     def obs_shape(self) -> tuple[int, ...]:
-        return tuple(int(d) for d in self.boards.shape[1:])
+        return self.boards.codec.shape
 
     @property
     def n_edges(self) -> int:
@@ -91,18 +116,40 @@ class ImaginedGraph:
         doubtful = (self.edge_flags & (EdgeFlag.UNCERTAIN | EdgeFlag.REJECTED)) != 0
         return np.asarray((self.successors >= 0) & ~doubtful)
 
+    def memory(self) -> dict[str, float]:
+        """Bytes held per node: the packed board, everything else, and the total."""
+        n = max(1, self.n_nodes)
+        others = sum(int(getattr(self, name).nbytes) for name in (*_NODE_NAMES, *_EDGE_NAMES))
+        others += self.index.nbytes
+        board = self.boards.nbytes
+        return {
+            "packed_board_bytes_per_node": board / n,
+            "other_bytes_per_node": others / n,
+            "bytes_per_node": (board + others) / n,
+            "total_bytes": float(board + others),
+        }
+
     # -- lookup --------------------------------------------------------------------------------
     @property
-    def index(self) -> dict[bytes, int]:
-        """Board bytes -> node id (built on first use)."""
+    def index(self) -> BoardIndex:
+        """Board bytes -> node id, a :class:`BoardIndex` (built on first use)."""
         if self._index is None:
-            flat = np.ascontiguousarray(self.boards).reshape(self.n_nodes, -1)
-            self._index = {row.tobytes(): i for i, row in enumerate(flat)}
+            self._index = BoardIndex(self.boards.codec, self.boards.packed, self.n_nodes)
         return self._index
 
     def find(self, board: NDArray[np.uint8]) -> int | None:
         """The node id of ``board``, or None if the graph does not hold it."""
         return self.index.get(np.ascontiguousarray(board, dtype=np.uint8).tobytes())
+
+    def find_many(self, boards: NDArray[np.uint8]) -> NDArray[np.int64]:
+        """(M, *obs_shape) boards -> (M,) node ids, -1 where the graph does not hold one."""
+        boards = np.asarray(boards, dtype=np.uint8)
+        ids = np.full(len(boards), -1, dtype=np.int64)
+        if len(boards) == 0 or boards.shape[1:] != self.obs_shape:
+            return ids
+        fits = boards.reshape(len(boards), -1).max(axis=1) < (1 << self.boards.codec.bits)
+        ids[fits] = self.index.lookup(boards[fits])
+        return ids
 
     def incoming_reward_in(self, low: float, high: float) -> NDArray[np.bool_]:
         """(N,) bool: nodes entered by at least one edge whose reward lies in [low, high]."""
@@ -139,40 +186,111 @@ class ImaginedGraph:
 
     # -- persistence ---------------------------------------------------------------------------
     def _arrays(self) -> dict[str, NDArray[Any]]:
-        return {
-            "boards": self.boards,
-            "terminal": self.terminal,
-            "expanded": self.expanded,
-            "depth": self.depth,
-            "successors": self.successors,
-            "edge_reward": self.edge_reward,
-            "edge_terminated": self.edge_terminated,
-            "edge_confidence": self.edge_confidence,
-            "edge_flags": self.edge_flags,
-        }
+        return {name: getattr(self, name) for name in (*_NODE_NAMES, *_EDGE_NAMES)}
 
     def digest(self) -> str:
-        """sha256 over every array (name, shape, dtype and bytes)."""
+        """sha256 over every array (name, shape, dtype and bytes), the boards unpacked.
+
+        Edge rewards and confidences enter as float32 whatever their storage, so a compact graph
+        and the same graph held in float32 share a digest."""
         h = hashlib.sha256()
+        h.update(f"boards:{self.boards.shape}:|u1;".encode())
+        for _, chunk in self.boards.chunks():
+            h.update(np.ascontiguousarray(chunk).tobytes())
         for name, array in self._arrays().items():
+            if name in ("edge_reward", "edge_confidence"):
+                array = np.asarray(array, dtype=np.float32)
             h.update(f"{name}:{array.shape}:{array.dtype.str};".encode())
             h.update(np.ascontiguousarray(array).tobytes())
         return h.hexdigest()
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write atomically (temp file then rename) with the digest in the metadata."""
+        """Write atomically (temp, then rename) with the digest in the metadata.
+
+        A path ending in ``.npz`` gets format 1 (one archive); any other path a folder in format
+        2, to be opened with :meth:`open` (memory-mapped)."""
         target = Path(path)
+        if target.suffix != ".npz":
+            return self.save_folder(target)
         target.parent.mkdir(parents=True, exist_ok=True)
         meta = json.dumps({"format": _FORMAT, "digest": self.digest(), "info": self.info})
         tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp.npz")
-        arrays: dict[str, Any] = {"meta": np.frombuffer(meta.encode(), dtype=np.uint8), **self._arrays()}
+        arrays: dict[str, Any] = {
+            "meta": np.frombuffer(meta.encode(), dtype=np.uint8),
+            "boards": np.asarray(self.boards),
+            **{k: (np.asarray(v, np.float32) if v.dtype == np.float16 else v) for k, v in self._arrays().items()},
+        }
         np.savez(tmp, **arrays)
         os.replace(tmp, target)
         return target
 
+    def save_folder(self, path: str | os.PathLike[str], digest: str | None = None) -> Path:
+        """Format 2: a folder of ``.npy`` files (packed boards, node and edge arrays, the hash
+        index) and ``meta.json``, written beside the target and renamed into place."""
+        target = Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir()
+        np.save(tmp / "boards.npy", np.ascontiguousarray(self.boards.packed))
+        np.save(tmp / "index.npy", np.ascontiguousarray(self.index.table))
+        for name, array in self._arrays().items():
+            np.save(tmp / f"{name}.npy", np.ascontiguousarray(array))
+        meta = {
+            "format": _FOLDER_FORMAT,
+            "digest": digest or self.digest(),
+            "codec": self.boards.codec.to_json(),
+            "n_nodes": self.n_nodes,
+            "info": self.info,
+        }
+        (tmp / "meta.json").write_text(json.dumps(meta))
+        old = target.with_name(f".{target.name}.{os.getpid()}.old")
+        if target.exists():
+            os.replace(target, old)
+        os.replace(tmp, target)
+        if old.exists():
+            shutil.rmtree(old, ignore_errors=True)
+        return target
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str], *, verify: bool = True, mmap: bool = True) -> ImaginedGraph:
+        """Open a format-2 folder by memory mapping (read-only arrays, nothing copied).
+
+        Args:
+            path: the folder written by :meth:`save_folder`.
+            verify: check the arrays against the recorded sha256 (reads every page once).
+            mmap: map the files (False reads them into memory).
+        """
+        folder = Path(path)
+        try:
+            meta = json.loads((folder / "meta.json").read_text())
+            if not isinstance(meta, dict) or meta.get("format") != _FOLDER_FORMAT:
+                raise ArtifactFormatError(f"{folder}: expected format {_FOLDER_FORMAT!r}")
+            mode = cast(Any, "r" if mmap else None)
+            arrays = {
+                name: np.load(folder / f"{name}.npy", mmap_mode=mode, allow_pickle=False)
+                for name in ("boards", "index", *_NODE_NAMES, *_EDGE_NAMES)
+            }
+            codec = BoardCodec.from_json(meta["codec"])
+        except (OSError, KeyError, ValueError, TypeError) as exc:
+            raise ArtifactFormatError(f"{folder}: not a readable imagined graph ({exc})") from exc
+        packed, table = arrays.pop("boards"), arrays.pop("index")
+        if packed.ndim != 2 or packed.shape[1] != codec.n_words or packed.dtype != np.uint64:
+            raise ArtifactFormatError(f"{folder}: boards: expected (N, {codec.n_words}) uint64")
+        graph = cls(boards=PackedBoards(codec, packed), info=dict(meta.get("info", {})), **arrays)
+        graph.check_consistent()
+        _check_table(folder, table, graph.n_nodes)
+        graph._index = BoardIndex(codec, packed, graph.n_nodes, table)
+        if verify and graph.digest() != meta.get("digest"):
+            raise ArtifactIntegrityError(f"{folder}: arrays do not match the recorded sha256")
+        return graph
+
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ImaginedGraph:
         """Read a graph written by :meth:`save`; a corrupted or tampered file raises."""
+        if Path(path).is_dir():
+            return cls.open(path)
         try:
             with np.load(path, allow_pickle=False) as archive:
                 meta = json.loads(archive["meta"].tobytes().decode())
@@ -183,7 +301,7 @@ class ImaginedGraph:
             raise ArtifactFormatError(f"{path}: expected format {_FORMAT!r}")
         try:
             graph = cls(info=dict(meta.get("info", {})), **arrays)
-        except TypeError as exc:
+        except (TypeError, ValueError) as exc:
             raise ArtifactFormatError(f"{path}: unexpected arrays ({exc})") from exc
         graph.check_consistent()
         if graph.digest() != meta.get("digest"):
@@ -196,10 +314,10 @@ class ImaginedGraph:
         problems = []
         if n != self.n_nodes:
             problems.append(f"successors: expected ({self.n_nodes}, A), got {self.successors.shape}")
-        for name in ("terminal", "expanded", "depth"):
+        for name in _NODE_NAMES:
             if getattr(self, name).shape != (self.n_nodes,):
                 problems.append(f"{name}: expected ({self.n_nodes},)")
-        for name in ("edge_reward", "edge_terminated", "edge_confidence", "edge_flags"):
+        for name in _EDGE_NAMES[1:]:
             if getattr(self, name).shape != (n, a):
                 problems.append(f"{name}: expected ({n}, {a})")
         if (
@@ -210,3 +328,21 @@ class ImaginedGraph:
             problems.append("successors: ids out of range")
         if problems:
             raise ArtifactFormatError("inconsistent imagined graph: " + "; ".join(problems))
+
+
+def _check_table(folder: Path, table: NDArray[Any], n: int) -> None:
+    """A saved index must hold each node once and leave empty slots (lookups stop there).
+
+    A wrong table can at worst miss a board (an unknown state, never safe): lookups compare the
+    packed board itself, so they never answer another node."""
+    size = len(table)
+    ok = (
+        table.dtype == np.int32
+        and table.ndim == 1
+        and size > n
+        and size & (size - 1) == 0
+        and int(np.count_nonzero(table != EMPTY)) == n
+        and (n == 0 or int(table.max()) < n)
+    )
+    if not ok:
+        raise ArtifactFormatError(f"{folder}: index: not a hash table of {n} nodes")
