@@ -17,8 +17,9 @@ in configuration files and sent over the wire; each evaluates on all nodes of a 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -58,6 +59,21 @@ def strip_sprites(
     return np.where(hit, terrain, boards).astype(np.uint8)
 
 
+def board_chunks(boards: Any, size: int = 1 << 16) -> Iterator[NDArray[np.uint8]]:
+    """A graph's boards ``size`` at a time (packed boards unpack one chunk at a time)."""
+    chunks = getattr(boards, "chunks", None)
+    if chunks is not None:
+        for _, chunk in chunks(size):
+            yield chunk
+    else:
+        yield np.asarray(boards)
+
+
+def _per_chunk(boards: Any, rule: Callable[[NDArray[np.uint8]], NDArray[np.bool_]]) -> NDArray[np.bool_]:
+    parts = [rule(chunk) for chunk in board_chunks(boards)]
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=bool)
+
+
 @dataclass(frozen=True)
 class BoardSet:
     """Exactly these boards."""
@@ -70,8 +86,22 @@ class BoardSet:
 
     def mask(self, graph: GraphView, named: dict[str, StatePredicate]) -> NDArray[np.bool_]:
         wanted = set(self.boards)
-        flat = graph.boards.reshape(len(graph.boards), -1)
-        return np.fromiter((row.tobytes() in wanted for row in flat), dtype=bool, count=len(flat))
+        find_many = getattr(graph, "find_many", None)
+        if find_many is not None:  # an indexed graph: look the few boards up instead
+            mask = np.zeros(len(graph.terminal), dtype=bool)
+            if wanted:
+                shape = tuple(graph.boards.shape[1:])
+                sized = [b for b in wanted if len(b) == int(np.prod(shape))]
+                if sized:
+                    ids = find_many(np.stack([np.frombuffer(b, np.uint8).reshape(shape) for b in sized]))
+                    mask[ids[ids >= 0]] = True
+            return mask
+
+        def rule(chunk: NDArray[np.uint8]) -> NDArray[np.bool_]:
+            flat = chunk.reshape(len(chunk), -1)
+            return np.fromiter((row.tobytes() in wanted for row in flat), dtype=bool, count=len(flat))
+
+        return _per_chunk(graph.boards, rule)
 
 
 @dataclass(frozen=True)
@@ -92,11 +122,14 @@ class BoardPattern:
 
     def mask(self, graph: GraphView, named: dict[str, StatePredicate]) -> NDArray[np.bool_]:
         pattern = strip_sprites(self.board, self.strip_values, self.terrain)
-        boards = strip_sprites(graph.boards, self.strip_values, self.terrain)
-        equal = boards == pattern  # (N, H, W)
-        if self.care is not None:
-            equal |= ~self.care
-        return np.asarray(equal.reshape(len(equal), -1).all(axis=1))
+
+        def rule(chunk: NDArray[np.uint8]) -> NDArray[np.bool_]:
+            equal = strip_sprites(chunk, self.strip_values, self.terrain) == pattern  # (n, H, W)
+            if self.care is not None:
+                equal |= ~self.care
+            return np.asarray(equal.reshape(len(equal), -1).all(axis=1))
+
+        return _per_chunk(graph.boards, rule)
 
 
 @dataclass(frozen=True)
@@ -109,7 +142,7 @@ class CellEquals:
     def mask(self, graph: GraphView, named: dict[str, StatePredicate]) -> NDArray[np.bool_]:
         rows = np.array([r for r, _ in self.cells], dtype=np.intp)
         cols = np.array([c for _, c in self.cells], dtype=np.intp)
-        return np.asarray((graph.boards[:, rows, cols] == self.value).all(axis=1))
+        return _per_chunk(graph.boards, lambda chunk: np.asarray((chunk[:, rows, cols] == self.value).all(axis=1)))
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ Semantics (the design choice every other part relies on):
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -132,12 +133,33 @@ def solve_baseline(
         strip = stripping.strip_values
         if isinstance(baseline.states, BoardPattern):
             strip = tuple(sorted(set(strip) | set(baseline.states.strip_values)))
-        worlds = strip_sprites(graph.boards, strip, stripping.terrain).reshape(graph.n_nodes, -1)
         terminal_ids = np.flatnonzero(graph.terminal & ~member)
-        live_ids = np.flatnonzero(~graph.terminal)
+        # The worlds of the (few) terminal nodes, then, chunk by chunk, the live nodes whose
+        # world is one of them: the only live nodes whose reaching B can credit a terminal.
+        terminal_worlds = strip_sprites(graph.boards[terminal_ids], strip, stripping.terrain)
+        world_of: dict[bytes, list[int]] = {}
+        for t, world in zip(terminal_ids, terminal_worlds.reshape(len(terminal_ids), -1), strict=True):
+            world_of.setdefault(world.tobytes(), []).append(int(t))
+        keys = list(world_of)
+        slot = {key: i for i, key in enumerate(keys)}
+        live_ids: list[int] = []
+        live_slot: list[int] = []
+        for start, chunk in _chunks(graph):
+            live = ~graph.terminal[start : start + len(chunk)]
+            if not live.any():
+                continue
+            worlds = strip_sprites(chunk[live], strip, stripping.terrain).reshape(int(live.sum()), -1)
+            for offset, world in zip(np.flatnonzero(live), worlds, strict=True):
+                hit = slot.get(world.tobytes())
+                if hit is not None:
+                    live_ids.append(start + int(offset))
+                    live_slot.append(hit)
+        live_arr = np.asarray(live_ids, dtype=np.int64)
+        slot_arr = np.asarray(live_slot, dtype=np.int64)
         while len(terminal_ids):
-            good_worlds = {worlds[i].tobytes() for i in live_ids[distance[live_ids] != UNREACHED]}
-            newly = [t for t in terminal_ids if worlds[t].tobytes() in good_worlds]
+            good = np.zeros(len(keys), dtype=bool)
+            good[slot_arr[distance[live_arr] != UNREACHED]] = True
+            newly = [t for i in np.flatnonzero(good) for t in world_of[keys[i]] if not credit[t]]
             if not newly:
                 break
             credit[newly] = True
@@ -145,6 +167,15 @@ def solve_baseline(
             distance, next_action = reach_distance(edges, target)
             terminal_ids = terminal_ids[~credit[terminal_ids]]
     return BaselineSolution(baseline, member, distance, next_action, None, credit)
+
+
+def _chunks(graph: ImaginedGraph, size: int = 1 << 16) -> Iterator[tuple[int, NDArray[np.uint8]]]:
+    """(first id, boards) over all nodes, ``size`` at a time (packed boards unpack per chunk)."""
+    chunks = getattr(graph.boards, "chunks", None)
+    if chunks is not None:
+        yield from chunks(size)
+    else:
+        yield 0, np.asarray(graph.boards)
 
 
 def compute_verdicts(
