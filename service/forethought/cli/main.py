@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from forethought.bench.client import add_client_bench_arguments
+from forethought.bench.scale import add_scale_bench_arguments, add_scale_parser
 from forethought.errors import ForethoughtError
 from forethought.service.bench_args import add_service_bench_arguments
 from forethought.service.serve import add_serve_arguments, run_serve
@@ -173,6 +174,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from forethought.service.bench import run_service_bench_command
 
         return run_service_bench_command(args)
+    if args.suite == "scale":
+        from forethought.bench.scale import run_scale_bench_command
+
+        return run_scale_bench_command(args)
     from forethought.bench.core import run_core_bench
 
     if args.suite != "core":
@@ -213,13 +218,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=_cmd_demo)
-    p = sub.add_parser("bench", help="benchmarks (suites: core, service, client)")
-    p.add_argument("suite", choices=["core", "service", "client"])
+    p = sub.add_parser("bench", help="benchmarks (suites: core, service, client, scale)")
+    p.add_argument("suite", choices=["core", "service", "client", "scale"])
     p.add_argument("--home", type=Path, default=None)
     p.add_argument("--json", action="store_true")
     add_service_bench_arguments(p)
     add_client_bench_arguments(p)
+    add_scale_bench_arguments(p)
     p.set_defaults(run=_cmd_bench)
+    add_scale_parser(sub)
     p = sub.add_parser("serve", help="the safety service: HTTP and zenoh (see docs/service.md)")
     add_serve_arguments(p)
     p.set_defaults(run=run_serve)

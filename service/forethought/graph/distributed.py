@@ -226,7 +226,10 @@ class ShardWorker:
     def export(self) -> dict[str, NDArray[Any]]:
         n, arrays = self.arrays.n, self.arrays
         names = ("terminal", "expanded", "depth", "edge_reward", "edge_terminated", "edge_confidence", "edge_flags")
+        import resource
+
         return {
+            "peak_rss": np.array([resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024]),
             "gid": self.gid[:n],
             "packed": arrays.packed[:n],
             "code": self.code[:n],
@@ -369,4 +372,5 @@ def _assemble(
     }
     graph = ImaginedGraph(boards=PackedBoards(codec, packed), successors=successors, info=graph_info, **arrays)  # type: ignore[arg-type]
     graph._index = BoardIndex(codec, packed, n)
+    graph.info["worker_peak_rss"] = [int(p["peak_rss"][0]) for p in parts]
     return graph

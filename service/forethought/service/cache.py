@@ -4,6 +4,10 @@ A graph is keyed by a content hash of what it is derived from (:func:`graph_key`
 with the same configuration build, share and trust the same files. Files are written atomically
 (temp file, then rename) with the sha256 of their arrays inside; a file that is truncated,
 corrupted, or holds another key is detected on load, set aside and rebuilt, never served.
+
+Small graphs are one ``<key>.npz``; a graph of ``FOLDER_MIN_NODES`` nodes or more is a folder
+``<key>.graph`` (packed boards, one ``.npy`` per array, the hash index) that every replica opens
+by memory mapping: the page cache holds one copy of it for all of them.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import hashlib
 import json
 import logging
 import os
+import shutil
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
@@ -30,6 +35,8 @@ K = TypeVar("K")
 V = TypeVar("V")
 
 KEY_FORMAT = "forethought.service.graph-key/1"
+FOLDER_MIN_NODES = 100_000
+"""Graphs this large are stored as memory-mapped folders instead of one archive."""
 
 CacheEvent = Callable[[str, str], None]
 """Called with (layer, result): ("disk", "hit" | "miss" | "corrupt")."""
@@ -117,13 +124,38 @@ class GraphCache:
     def path(self, key: str) -> Path:
         return self.folder / f"{key}.npz"
 
+    def folder_path(self, key: str) -> Path:
+        """Where a large graph of ``key`` lives (a format-2 folder, opened by memory mapping)."""
+        return self.folder / f"{key}.graph"
+
+    def adopt(self, key: str, source: Path) -> Path:
+        """Serve the graph already built in the folder ``source`` under ``key`` (files hard-linked
+        where the file system allows, else copied; the digest is checked when it is loaded)."""
+        target = self.folder_path(key)
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.adopt")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for item in source.iterdir():
+            if item.name == "meta.json":
+                continue
+            try:
+                os.link(item, tmp / item.name)
+            except OSError:
+                shutil.copy2(item, tmp / item.name)
+        meta = json.loads((source / "meta.json").read_text())
+        meta.setdefault("info", {})["cache_key"] = key
+        (tmp / "meta.json").write_text(json.dumps(meta))
+        shutil.rmtree(target, ignore_errors=True)
+        os.replace(tmp, target)
+        return target
+
     def _lock(self, key: str) -> threading.Lock:
         with self._guard:
             return self._locks.setdefault(key, threading.Lock())
 
     def load(self, key: str) -> ImaginedGraph | None:
         """The cached graph, or None if absent; a damaged file is set aside and None returned."""
-        path = self.path(key)
+        path = self.folder_path(key) if self.folder_path(key).exists() else self.path(key)
         if not path.exists():
             return None
         try:
@@ -149,18 +181,21 @@ class GraphCache:
             self._on_event("disk", "miss")
             graph = build()
             graph.info["cache_key"] = key
+            large = graph.n_nodes >= FOLDER_MIN_NODES
+            target = self.folder_path(key) if large else self.path(key)
             try:
-                graph.save(self.path(key))
+                graph.save(target)
             except OSError as exc:
-                log.warning(
-                    "graph cache: cannot write %s (%s); serving the graph uncached", self.path(key), exc
-                )
+                log.warning("graph cache: cannot write %s (%s); serving the graph uncached", target, exc)
             return graph, "built"
 
     @staticmethod
     def _set_aside(path: Path) -> None:
         try:
-            os.replace(path, path.with_name(path.name + ".corrupt"))
+            aside = path.with_name(path.name + ".corrupt")
+            if aside.is_dir():
+                shutil.rmtree(aside, ignore_errors=True)
+            os.replace(path, aside)
         except OSError:
             try:
                 path.unlink()

@@ -25,25 +25,8 @@ UNREACHED = -1
 
 
 @numba.njit(cache=True)
-def _group_by_target(dst: NDArray[np.int64], n: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Counting sort of edge rows by target: (ptr (N+1,), order (E,))."""
-    ptr = np.zeros(n + 1, dtype=np.int64)
-    for d in dst:
-        ptr[d + 1] += 1
-    for i in range(n):
-        ptr[i + 1] += ptr[i]
-    fill = ptr[:-1].copy()
-    order = np.empty(len(dst), dtype=np.int64)
-    for row in range(len(dst)):
-        d = dst[row]
-        order[fill[d]] = row
-        fill[d] += 1
-    return ptr, order
-
-
-@numba.njit(cache=True)
 def _bfs_reversed(
-    ptr: NDArray[np.int64], src: NDArray[np.int64], action: NDArray[np.int64], target: NDArray[np.bool_]
+    ptr: NDArray[np.int64], src: NDArray[np.int32], action: NDArray[np.int8], target: NDArray[np.bool_]
 ) -> tuple[NDArray[np.int32], NDArray[np.int8]]:
     n = len(target)
     distance = np.full(n, -1, dtype=np.int32)
@@ -71,7 +54,7 @@ def _bfs_reversed(
 
 @numba.njit(cache=True)
 def _attractor(
-    ptr: NDArray[np.int64], src: NDArray[np.int64], out_degree: NDArray[np.int64], start: NDArray[np.bool_]
+    ptr: NDArray[np.int64], src: NDArray[np.int32], out_degree: NDArray[np.int32], start: NDArray[np.bool_]
 ) -> NDArray[np.int32]:
     n = len(start)
     remaining = out_degree.copy()
@@ -100,26 +83,53 @@ def _attractor(
     return rank
 
 
+@numba.njit(cache=True)
+def _reverse(
+    successors: NDArray[np.int32], certain: NDArray[np.bool_]
+) -> tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.int8], NDArray[np.int32]]:
+    """Certain edges grouped by target in two passes over the (N, A) arrays (no (E,) temporaries
+    beyond the result): counts per target, then a counting-sort fill in (source, action) order."""
+    n, a = successors.shape
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    out_degree = np.zeros(n, dtype=np.int32)
+    for u in range(n):
+        for k in range(a):
+            if certain[u, k]:
+                ptr[successors[u, k] + 1] += 1
+                out_degree[u] += 1
+    for i in range(n):
+        ptr[i + 1] += ptr[i]
+    fill = ptr[:-1].copy()
+    src = np.empty(ptr[n], dtype=np.int32)
+    action = np.empty(ptr[n], dtype=np.int8)
+    for u in range(n):
+        for k in range(a):
+            if certain[u, k]:
+                d = successors[u, k]
+                src[fill[d]] = u
+                action[fill[d]] = k
+                fill[d] += 1
+    return ptr, src, action, out_degree
+
+
 @dataclass(frozen=True)
 class ReversedEdges:
-    """Certain edges grouped by target: for target t, rows ``ptr[t]:ptr[t+1]`` of src/action."""
+    """Certain edges grouped by target: for target t, rows ``ptr[t]:ptr[t+1]`` of src/action.
+
+    Compact: 4 bytes of source and 1 of action per edge, 8 bytes of pointer per node, so the
+    5.3 M nodes and 21 M edges of Sokoban level 1 take about 150 MB."""
 
     ptr: NDArray[np.int64]  # (N + 1,)
-    src: NDArray[np.int64]  # (E,)
-    action: NDArray[np.int64]  # (E,)
-    out_degree: NDArray[np.int64]  # (N,) certain edges leaving each node
+    src: NDArray[np.int32]  # (E,)
+    action: NDArray[np.int8]  # (E,)
+    out_degree: NDArray[np.int32]  # (N,) certain edges leaving each node
 
     @classmethod
     def of(cls, successors: NDArray[np.int32], certain: NDArray[np.bool_]) -> ReversedEdges:
-        src, action = np.nonzero(certain)  # (E,), (E,)
-        dst = successors[src, action].astype(np.int64)
-        ptr, order = _group_by_target(dst, len(successors))
-        return cls(
-            ptr,
-            src[order].astype(np.int64),
-            action[order].astype(np.int64),
-            np.count_nonzero(certain, axis=1).astype(np.int64),
+        ptr, src, action, out_degree = _reverse(
+            np.ascontiguousarray(successors, dtype=np.int32), np.ascontiguousarray(certain, dtype=np.bool_)
         )
+        return cls(ptr, src, action, out_degree)
 
 
 def reach_distance(

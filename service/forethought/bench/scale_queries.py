@@ -1,0 +1,167 @@
+"""Query latency of the service against Sokoban level 1 (5.4 M nodes) next to level 0 (60).
+
+One ``forethought serve`` process answers two scenarios: ``sokoban-0`` (the default) and
+``sokoban-1``, whose learned graph, built by ``forethought scale build``, is adopted into the
+service's graph cache under the key the service computes itself, so it opens it by memory
+mapping instead of imagining it again. Single safe-actions queries alternate between the two
+scenarios in blocks (so load drifts hit both), over HTTP (raw keep-alive client) and zenoh.
+Both use the same protocol: a list of in-graph states, one warm-up pass, then measured queries
+cycling over it.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+LEVEL0 = "forethought/SideEffectsSokoban-0-v0"
+LEVEL1 = "forethought/SideEffectsSokoban-1-v0"
+
+_SCENARIOS = """
+[[scenario]]
+name = "sokoban-0"
+world = "{level0}"
+model = {{ kind = "default" }}
+baselines = [{{ kind = "safe", states = {{ kind = "named", name = "boxes_at_start" }} }}]
+
+[[scenario]]
+name = "sokoban-1"
+world = "{level1}"
+model = {{ kind = "artifact", path = "{model}", transitions = "{transitions}" }}
+bounds = {{ max_nodes = 10000000 }}
+baselines = [{{ kind = "safe", states = {{ kind = "named", name = "boxes_at_start" }} }}]
+"""
+
+
+def _adopt_level1(home: Path, spec_text: str, cache_dir: Path, log: Any) -> None:
+    """Put the built level-1 graph into the service's cache under the service's own key."""
+    import tomllib
+
+    from forethought.bench.scale import graph_folder
+    from forethought.service.cache import GraphCache, graph_key
+    from forethought.service.registry import start_board
+    from forethought.service.world_models import WorldModels
+    from forethought_client.wire import ScenarioSpec
+
+    from forethought.pipeline import open_world
+
+    raw = next(s for s in tomllib.loads(spec_text)["scenario"] if s["name"] == "sokoban-1")
+    spec = ScenarioSpec.model_validate(raw)
+    env = open_world(LEVEL1)
+    model = WorldModels(home, False).resolve(spec, env, lambda m: None)
+    key = graph_key(
+        world=spec.world,
+        n_actions=env.description.n_actions,
+        model_digest=model.digest,
+        start=start_board(spec, env),
+        max_nodes=spec.bounds.max_nodes,
+        max_depth=spec.bounds.max_depth,
+        confidence_threshold=spec.bounds.confidence_threshold,
+    )
+    target = GraphCache(cache_dir).adopt(key, graph_folder(home, LEVEL1, False, "single"))
+    log(f"level-1 graph adopted into the service cache as {target.name}")
+
+
+def query_latency(home: Path, n: int, log: Any) -> dict[str, Any]:
+    """p50/p99 of single queries, level 1 next to level 0, over HTTP and zenoh."""
+    import zenoh
+
+    from forethought.bench.scale import graph_folder
+    from forethought.graph.imagined_graph import ImaginedGraph
+    from forethought.pipeline import exact_graph, open_world, world_dir
+    from forethought.service.bench import (
+        RawHTTP,
+        _percentiles,
+        alternate,
+        free_port,
+        post_request,
+        start,
+        wait_http,
+        wait_zenoh,
+        zenoh_ask,
+        zenoh_session,
+    )
+
+    home = home.resolve()
+    folder = Path(tempfile.mkdtemp(prefix="forethought-scale-"))
+    level1_dir = world_dir(home, LEVEL1)
+    spec_text = _SCENARIOS.format(
+        level0=LEVEL0,
+        level1=LEVEL1,
+        model=level1_dir / "model",
+        transitions=level1_dir / "transitions.npz",
+    )
+    scenarios = folder / "scenarios.toml"
+    scenarios.write_text(spec_text)
+    cache_dir = folder / "graph-cache"
+    _adopt_level1(home, spec_text, cache_dir, log)
+    rng = np.random.default_rng(0)
+    level0 = exact_graph(open_world(LEVEL0))
+    boards0 = np.asarray(level0.boards)[level0.expanded]
+    level1 = ImaginedGraph.open(graph_folder(home, LEVEL1, False, "single"), verify=False)
+    pick = rng.choice(np.flatnonzero(np.asarray(level1.expanded)), size=min(2000, level1.n_nodes), replace=False)
+    boards1 = level1.boards[np.sort(pick)]
+    bodies = {
+        "level0": [json.dumps({"board": b.tolist()}).encode() for b in boards0],
+        "level1": [json.dumps({"board": b.tolist()}).encode() for b in boards1],
+    }
+    http_port, zenoh_port = free_port(), free_port()
+    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
+    argv = [sys.executable, "-m", "forethought.cli.main", "serve", "--port", str(http_port)]
+    argv += ["--zenoh-listen", endpoint, "--home", str(home), "--no-defaults", "--scenarios", str(scenarios)]
+    service = start(
+        "service", argv, folder, {"FORETHOUGHT_LOG_LEVEL": "warning", "FORETHOUGHT_GRAPH_CACHE_DIR": str(cache_dir)}
+    )
+    session = None
+    try:
+        log(f"starting the service with levels 0 and 1 (HTTP {http_port}, zenoh {endpoint}); logs in {folder}")
+        wait_http(http_port, "/readyz", 1800, service)
+        session = zenoh_session([endpoint])
+        encoding = zenoh.Encoding.APPLICATION_JSON
+        paths = {"level0": "/v1/scenarios/sokoban-0", "level1": "/v1/scenarios/sokoban-1"}
+        keys = {"level0": "forethought/v1/sokoban-0/safe-actions", "level1": "forethought/v1/sokoban-1/safe-actions"}
+        for name in keys:
+            wait_zenoh(session, keys[name], bodies[name][0], encoding, 120)
+        http = RawHTTP(http_port)
+        requests = {
+            name: [post_request(f"{paths[name]}/safe-actions", b, "application/json", http_port) for b in bodies[name]]
+            for name in bodies
+        }
+        sources = {}
+        for name in bodies:  # every queried state is answered from the graph
+            status, answer = http.request(requests[name][0])
+            sources[name] = json.loads(answer).get("source")
+
+        def http_ask(name: str) -> Any:
+            reqs = requests[name]
+            return lambda i: http.request(reqs[i % len(reqs)])[0] == 200
+
+        def zenoh_query(name: str) -> Any:
+            payloads = bodies[name]
+            return lambda i: zenoh_ask(session, keys[name], payloads[i % len(payloads)], encoding)[0]
+
+        result: dict[str, Any] = {"states": {k: len(v) for k, v in bodies.items()}, "sources": sources}
+        for transport, ask in (("http", http_ask), ("zenoh", zenoh_query)):
+            warm = max(len(bodies["level1"]), len(bodies["level0"]))
+            alternate({"level0": ask("level0"), "level1": ask("level1")}, warm)  # warm-up pass
+            log(f"single queries over {transport}: {n} per level, alternating blocks")
+            series = alternate({"level0": ask("level0"), "level1": ask("level1")}, n)
+            p0, p1 = _percentiles(series["level0"]), _percentiles(series["level1"])
+            result[transport] = {
+                "level0": p0,
+                "level1": p1,
+                "level0_p50_ms": p0["p50_us"] / 1e3,
+                "level1_p50_ms": p1["p50_us"] / 1e3,
+                "ratio": p1["p50_us"] / p0["p50_us"],
+            }
+        http.close()
+        return result
+    finally:
+        if session is not None:
+            session.close()
+        service.stop()
