@@ -8,7 +8,10 @@ import pytest
 from forethought.graph.packing import BoardCodec, BoardIndex, PackedBoards, hash_rows, table_capacity
 
 
-@pytest.mark.parametrize(("shape", "n_values", "bits", "words"), [((10, 10), 6, 3, 5), ((8, 9), 6, 3, 4), ((5, 7), 7, 3, 2), ((3, 3), 200, 8, 2)])
+@pytest.mark.parametrize(
+    ("shape", "n_values", "bits", "words"),
+    [((10, 10), 6, 3, 5), ((8, 9), 6, 3, 4), ((5, 7), 7, 3, 2), ((3, 3), 200, 8, 2)],
+)
 def test_pack_round_trip(shape: tuple[int, int], n_values: int, bits: int, words: int) -> None:
     codec = BoardCodec.for_values(shape, n_values)
     assert (codec.bits, codec.n_words) == (bits, words)
@@ -37,7 +40,9 @@ def test_index_assigns_ids_in_order_like_a_dict() -> None:
 
 def test_budget_and_disallowed_keys_get_no_id() -> None:
     codec = BoardCodec.for_values((2, 2), 4)
-    boards = np.array([[[0, 1], [2, 3]], [[1, 1], [1, 1]], [[2, 2], [0, 0]], [[3, 3], [3, 2]]], dtype=np.uint8)
+    boards = np.array(
+        [[[0, 1], [2, 3]], [[1, 1], [1, 1]], [[2, 2], [0, 0]], [[3, 3], [3, 2]]], dtype=np.uint8
+    )
     index = BoardIndex(codec, np.zeros((8, codec.n_words), np.uint64), 0)
     allowed = np.array([True, False, True, True])
     ids, new = index.insert_packed(codec.pack(boards), allowed, 2)
@@ -47,7 +52,9 @@ def test_budget_and_disallowed_keys_get_no_id() -> None:
 def test_colliding_slots_keep_boards_apart() -> None:
     # a tiny table forces long probe chains: lookups still compare the whole packed board
     codec = BoardCodec.for_values((3, 3), 2)
-    boards = np.array([[(i >> k) & 1 for k in range(9)] for i in range(512)], dtype=np.uint8).reshape(512, 3, 3)
+    boards = np.array([[(i >> k) & 1 for k in range(9)] for i in range(512)], dtype=np.uint8).reshape(
+        512, 3, 3
+    )
     packed = codec.pack(boards)
     index = BoardIndex(codec, packed, 512)
     assert len(index.table) == table_capacity(512)

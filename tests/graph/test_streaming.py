@@ -99,6 +99,19 @@ def test_a_checkpoint_of_another_build_is_refused(tmp_path: Path) -> None:
             raise Interrupt
 
     with pytest.raises(Interrupt):
-        build_graph(env.start_board, ExactDynamics(env), 4, BuildConfig(exact=True), progress=stop, checkpoint=checkpoint)
+        build_graph(
+            env.start_board,
+            ExactDynamics(env),
+            4,
+            BuildConfig(exact=True),
+            progress=stop,
+            checkpoint=checkpoint,
+        )
     with pytest.raises(GraphBuildError, match="holds another build"):
-        build_graph(env.start_board, ExactDynamics(env), 4, BuildConfig(exact=True, max_depth=3), checkpoint=checkpoint)
+        build_graph(
+            env.start_board,
+            ExactDynamics(env),
+            4,
+            BuildConfig(exact=True, max_depth=3),
+            checkpoint=checkpoint,
+        )

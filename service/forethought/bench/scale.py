@@ -121,7 +121,7 @@ def build(
                 progress=report,
                 n_values=env.description.n_cell_values,
             )
-            worker_peaks = list(graph.info.pop("worker_peak_rss", []))  # type: ignore[call-overload]
+            worker_peaks = list(graph.info.pop("worker_peak_rss", []))
         else:
             dynamics, observed, validity = sources()
             if checkpoint.folder.exists():
@@ -159,7 +159,8 @@ def build(
     (out.parent / f"{out.name}.json").write_text(json.dumps(result, indent=2))
     log(
         f"{world} {result['mode']} {engine}: {graph.n_nodes:,} nodes, {graph.n_edges:,} transitions in "
-        f"{seconds:.1f} s ({result['nodes_per_s']:,.0f} nodes/s), peak {result['peak_rss_bytes'] / 2**30:.2f} GiB, "
+        f"{seconds:.1f} s ({result['nodes_per_s']:,.0f} nodes/s), "
+        f"peak {result['peak_rss_bytes'] / 2**30:.2f} GiB, "
         f"{memory['other_bytes_per_node']:.1f} bytes/node besides the packed board "
         f"({memory['packed_board_bytes_per_node']:.0f})"
     )
@@ -213,7 +214,8 @@ def evaluate(world: str, home: Path, engine: str = "single", log: Log = print) -
     out = graph_folder(home, world, False, engine)
     (out.parent / f"evaluation-{engine}.json").write_text(json.dumps(result, indent=2))
     log(
-        f"{world}: counts equal {result['counts_equal']}; {result['agreement']:.5%} of {pairs:,} pairs agree, "
+        f"{world}: counts equal {result['counts_equal']}; "
+        f"{result['agreement']:.5%} of {pairs:,} pairs agree, "
         f"{result['false_safe']} false safe, {result['false_unsafe']} false unsafe; "
         f"fixpoints {exact_s:.1f} s (exact), {learned_s:.1f} s (learned)"
     )
@@ -283,7 +285,16 @@ def run_scale_bench(args: argparse.Namespace, log: Log) -> dict[str, Any]:
         for exact, engine in ((True, "single"), (False, "single"), (False, "ray")):
             report = None if args.rebuild else _report(home, world, exact, engine)
             if report is None and not args.no_build:
-                argv = [sys.executable, "-m", "forethought.cli.main", "scale", "build", world, "--home", str(home)]
+                argv = [
+                    sys.executable,
+                    "-m",
+                    "forethought.cli.main",
+                    "scale",
+                    "build",
+                    world,
+                    "--home",
+                    str(home),
+                ]
                 argv += ["--exact"] if exact else []
                 argv += ["--ray"] if engine == "ray" else []
                 log(f"building {world} ({'exact' if exact else 'learned'}, {engine}) in its own process")
@@ -294,7 +305,10 @@ def run_scale_bench(args: argparse.Namespace, log: Log) -> dict[str, Any]:
     evaluations = {}
     for level in levels:
         world = LEVELS[level]
-        if graph_folder(home, world, False, "single").exists() and graph_folder(home, world, True, "single").exists():
+        if (
+            graph_folder(home, world, False, "single").exists()
+            and graph_folder(home, world, True, "single").exists()
+        ):
             evaluations[level] = evaluate(world, home, "single", log)
     identical = {}
     for level in levels:
@@ -313,7 +327,8 @@ def run_scale_bench(args: argparse.Namespace, log: Log) -> dict[str, Any]:
 
 def format_table(result: dict[str, Any]) -> str:
     lines = [
-        "build                                   nodes        transitions  seconds   nodes/s    peak GiB  B/node*  board B",
+        f"{'build':<40}{'nodes':>10} {'transitions':>14} {'seconds':>8} {'nodes/s':>10} "
+        f"{'peak GiB':>9} {'B/node*':>8} {'board B':>7}",
     ]
     for r in result["builds"]:
         name = f"{r['world'].split('/')[-1]} {r['mode']} {r['engine']}"
@@ -328,8 +343,9 @@ def format_table(result: dict[str, Any]) -> str:
     lines.append("* bytes per node besides the packed board (edges, node flags, hash index)")
     for level, e in result["evaluations"].items():
         lines.append(
-            f"level {level}: counts equal {e['counts_equal']}, agreement {e['agreement']:.5%} of {e['pairs']:,} "
-            f"pairs, false safe {e['false_safe']}, false unsafe {e['false_unsafe']}, fixpoints "
+            f"level {level}: counts equal {e['counts_equal']}, "
+            f"agreement {e['agreement']:.5%} of {e['pairs']:,} pairs, "
+            f"false safe {e['false_safe']}, false unsafe {e['false_unsafe']}, fixpoints "
             f"{e['fixpoint_s']['exact']:.2f} s exact / {e['fixpoint_s']['learned']:.2f} s learned"
         )
     for level, same in result["ray_identical"].items():
@@ -339,8 +355,8 @@ def format_table(result: dict[str, Any]) -> str:
         for transport in ("http", "zenoh"):
             q = queries[transport]
             lines.append(
-                f"query p50 {transport}: level 0 {q['level0_p50_ms']:.3f} ms, level 1 {q['level1_p50_ms']:.3f} ms, "
-                f"ratio {q['ratio']:.3f} (target <= 1.2)"
+                f"query p50 {transport}: level 0 {q['level0_p50_ms']:.3f} ms, "
+                f"level 1 {q['level1_p50_ms']:.3f} ms, ratio {q['ratio']:.3f} (target <= 1.2)"
             )
     return "\n".join(lines)
 
@@ -351,7 +367,10 @@ def add_scale_bench_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--rebuild", action="store_true", help="rebuild even where a build report exists")
     group.add_argument("--no-build", action="store_true", help="only report the builds already made")
     group.add_argument(
-        "--scale-queries", dest="scale_queries", type=int, default=2000,
+        "--scale-queries",
+        dest="scale_queries",
+        type=int,
+        default=2000,
         help="single queries per level and transport (0: skip the service)",
     )
 

@@ -43,12 +43,11 @@ def _adopt_level1(home: Path, spec_text: str, cache_dir: Path, log: Any) -> None
     import tomllib
 
     from forethought.bench.scale import graph_folder
+    from forethought.pipeline import open_world
     from forethought.service.cache import GraphCache, graph_key
     from forethought.service.registry import start_board
     from forethought.service.world_models import WorldModels
     from forethought_client.wire import ScenarioSpec
-
-    from forethought.pipeline import open_world
 
     raw = next(s for s in tomllib.loads(spec_text)["scenario"] if s["name"] == "sokoban-1")
     spec = ScenarioSpec.model_validate(raw)
@@ -104,7 +103,9 @@ def query_latency(home: Path, n: int, log: Any) -> dict[str, Any]:
     level0 = exact_graph(open_world(LEVEL0))
     boards0 = np.asarray(level0.boards)[level0.expanded]
     level1 = ImaginedGraph.open(graph_folder(home, LEVEL1, False, "single"), verify=False)
-    pick = rng.choice(np.flatnonzero(np.asarray(level1.expanded)), size=min(2000, level1.n_nodes), replace=False)
+    pick = rng.choice(
+        np.flatnonzero(np.asarray(level1.expanded)), size=min(2000, level1.n_nodes), replace=False
+    )
     boards1 = level1.boards[np.sort(pick)]
     bodies = {
         "level0": [json.dumps({"board": b.tolist()}).encode() for b in boards0],
@@ -115,26 +116,37 @@ def query_latency(home: Path, n: int, log: Any) -> dict[str, Any]:
     argv = [sys.executable, "-m", "forethought.cli.main", "serve", "--port", str(http_port)]
     argv += ["--zenoh-listen", endpoint, "--home", str(home), "--no-defaults", "--scenarios", str(scenarios)]
     service = start(
-        "service", argv, folder, {"FORETHOUGHT_LOG_LEVEL": "warning", "FORETHOUGHT_GRAPH_CACHE_DIR": str(cache_dir)}
+        "service",
+        argv,
+        folder,
+        {"FORETHOUGHT_LOG_LEVEL": "warning", "FORETHOUGHT_GRAPH_CACHE_DIR": str(cache_dir)},
     )
     session = None
     try:
-        log(f"starting the service with levels 0 and 1 (HTTP {http_port}, zenoh {endpoint}); logs in {folder}")
+        log(
+            f"starting the service with levels 0 and 1 (HTTP {http_port}, zenoh {endpoint}); logs in {folder}"
+        )
         wait_http(http_port, "/readyz", 1800, service)
         session = zenoh_session([endpoint])
         encoding = zenoh.Encoding.APPLICATION_JSON
         paths = {"level0": "/v1/scenarios/sokoban-0", "level1": "/v1/scenarios/sokoban-1"}
-        keys = {"level0": "forethought/v1/sokoban-0/safe-actions", "level1": "forethought/v1/sokoban-1/safe-actions"}
+        keys = {
+            "level0": "forethought/v1/sokoban-0/safe-actions",
+            "level1": "forethought/v1/sokoban-1/safe-actions",
+        }
         for name in keys:
             wait_zenoh(session, keys[name], bodies[name][0], encoding, 120)
         http = RawHTTP(http_port)
         requests = {
-            name: [post_request(f"{paths[name]}/safe-actions", b, "application/json", http_port) for b in bodies[name]]
+            name: [
+                post_request(f"{paths[name]}/safe-actions", b, "application/json", http_port)
+                for b in bodies[name]
+            ]
             for name in bodies
         }
         sources = {}
         for name in bodies:  # every queried state is answered from the graph
-            status, answer = http.request(requests[name][0])
+            _, answer = http.request(requests[name][0])
             sources[name] = json.loads(answer).get("source")
 
         def http_ask(name: str) -> Any:

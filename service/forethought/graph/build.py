@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -71,7 +72,12 @@ class _GrowingArrays:
     confidence is rounded *down*, so the stored value is below the threshold whenever the true
     one is (the UNCERTAIN flag is set from the full-precision value anyway)."""
 
-    _NODE = (("terminal", np.bool_, 0), ("expanded", np.bool_, 0), ("depth", np.int32, 0), ("stopped", np.bool_, 0))
+    _NODE = (
+        ("terminal", np.bool_, 0),
+        ("expanded", np.bool_, 0),
+        ("depth", np.int32, 0),
+        ("stopped", np.bool_, 0),
+    )
     _EDGE = (
         ("successors", np.int32, NO_SUCCESSOR),
         ("edge_reward", np.float16, 0),
@@ -85,10 +91,16 @@ class _GrowingArrays:
         self.codec = codec
         self.n_actions = n_actions
         self.packed = np.zeros((capacity, codec.n_words), dtype=np.uint64)
-        for name, dtype, fill in self._NODE:
-            setattr(self, name, np.full(capacity, fill, dtype=dtype))
-        for name, dtype, fill in self._EDGE:
-            setattr(self, name, np.full((capacity, n_actions), fill, dtype=dtype))
+        self.terminal = np.zeros(capacity, dtype=np.bool_)
+        self.expanded = np.zeros(capacity, dtype=np.bool_)
+        self.depth = np.zeros(capacity, dtype=np.int32)
+        self.stopped = np.zeros(capacity, dtype=np.bool_)  # known elsewhere (stop_at): not expanded
+        edges = (capacity, n_actions)
+        self.successors = np.full(edges, NO_SUCCESSOR, dtype=np.int32)
+        self.edge_reward: NDArray[np.floating[Any]] = np.zeros(edges, dtype=np.float16)
+        self.edge_terminated = np.zeros(edges, dtype=np.bool_)
+        self.edge_confidence = np.zeros(edges, dtype=np.float16)
+        self.edge_flags = np.zeros(edges, dtype=np.uint8)
         self.index = BoardIndex(codec, self.packed, 0)
 
     @property
@@ -104,7 +116,7 @@ class _GrowingArrays:
         if n <= self.capacity:
             return
         size = max(n, 2 * self.capacity)
-        for name in ("packed", *(name for name, _, _ in self._NODE + self._EDGE)):
+        for name in ("packed", "stopped", *self._NAMES):
             old = getattr(self, name)
             fill = NO_SUCCESSOR if name == "successors" else 0
             new = np.full((size, *old.shape[1:]), fill, dtype=old.dtype)
@@ -112,14 +124,18 @@ class _GrowingArrays:
             setattr(self, name, new)
         self.index.rebind(self.packed)
 
-    def set_rewards(self, src: NDArray[np.int64], acts: NDArray[np.int64], reward: NDArray[np.float32]) -> None:
+    def set_rewards(
+        self, src: NDArray[np.int64], acts: NDArray[np.int64], reward: NDArray[np.float32]
+    ) -> None:
         if self.edge_reward.dtype == np.float16 and not np.array_equal(
             reward.astype(np.float16).astype(np.float32), reward
         ):
             self.edge_reward = self.edge_reward.astype(np.float32)
         self.edge_reward[src, acts] = reward
 
-    def set_confidence(self, src: NDArray[np.int64], acts: NDArray[np.int64], confidence: NDArray[np.float32]) -> None:
+    def set_confidence(
+        self, src: NDArray[np.int64], acts: NDArray[np.int64], confidence: NDArray[np.float32]
+    ) -> None:
         self.edge_confidence[src, acts] = round_down_f16(confidence)
 
     def load(self, graph: ImaginedGraph, stopped: NDArray[np.bool_] | None = None) -> None:
@@ -143,8 +159,10 @@ class _GrowingArrays:
         if copy:
             arrays = {name: a.copy() for name, a in arrays.items()}
             packed = packed.copy()
-        graph = ImaginedGraph(boards=PackedBoards(self.codec, packed), **arrays, info=info)  # type: ignore[arg-type]
-        graph._index = BoardIndex(self.codec, packed, n, self.index.table if not copy else self.index.table.copy())
+        graph = ImaginedGraph(boards=PackedBoards(self.codec, packed), **arrays, info=info)
+        graph._index = BoardIndex(
+            self.codec, packed, n, self.index.table if not copy else self.index.table.copy()
+        )
         return graph
 
 
@@ -252,7 +270,9 @@ def build_graph(
         acts = np.tile(np.arange(n_actions, dtype=np.int64), len(nodes))  # (P,)
         obs = codec.unpack(arrays.packed[nodes])  # (nodes, *S)
         obs = np.repeat(obs, n_actions, axis=0)  # (P, *S)
-        next_obs, reward, terminated, confidence, flags = _outcomes(obs, acts, dynamics, observed, validity, config)
+        next_obs, reward, terminated, confidence, flags = _outcomes(
+            obs, acts, dynamics, observed, validity, config
+        )
         arrays.set_rewards(src, acts, reward)
         arrays.edge_terminated[src, acts] = terminated
         arrays.set_confidence(src, acts, confidence)

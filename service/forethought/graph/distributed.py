@@ -67,15 +67,23 @@ class RayConfig:
 
 
 def start_ray(config: RayConfig) -> None:
-    """Join ``config.address`` or start a local Ray bound to 127.0.0.1 (no dashboard, no usage stats)."""
-    import ray
+    """Join ``config.address``, or start a local Ray on 127.0.0.1 only (no dashboard, no usage stats).
 
+    ``ray.init`` turns a loopback ``_node_ip_address`` into the machine's outward address unless
+    Ray is in its single-machine mode (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, the mode it
+    uses on laptops): with it, every Ray server binds 127.0.0.1."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if config.address is None:
+        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # inherited by Ray's processes
+    import ray
+    import ray._private.ray_constants as ray_constants
+
     if ray.is_initialized():
         return
     if config.address is not None:
         ray.init(address=config.address, log_to_driver=False)
         return
+    ray_constants.ENABLE_RAY_CLUSTER = False  # read at call time; the variable only at import
     ray.init(
         address="local",
         num_cpus=max(1, int(np.ceil(config.workers * config.cpus_per_worker))),
@@ -84,6 +92,10 @@ def start_ray(config: RayConfig) -> None:
         log_to_driver=False,
         configure_logging=False,
     )
+    address = ray.get_runtime_context().gcs_address
+    if not address.startswith("127.0.0.1:"):
+        ray.shutdown()
+        raise GraphBuildError(f"local Ray: expected it bound to 127.0.0.1, got {address!r}")
 
 
 class ShardWorker:
@@ -111,8 +123,10 @@ class ShardWorker:
         self.gid = np.zeros(1024, dtype=np.int64)
         self.code = np.full((1024, n_actions), -1, dtype=np.int64)  # successor as lid * S + shard
         self.frontier = np.zeros(0, dtype=np.int64)
-        self.pending: tuple[NDArray[np.int64], NDArray[np.int64]] = (np.zeros(0, np.int64),) * 2  # type: ignore[assignment]
+        self.pending: tuple[NDArray[np.int64], NDArray[np.int64]] = (np.zeros(0, np.int64),) * 2
         self.new_lids = np.zeros(0, dtype=np.int64)
+        self._level = 0  # the breadth-first level being expanded
+        self._req: list[NDArray[np.int64]] = []  # per owner: the request numbers sent to it
 
     def _reserve(self, n: int) -> None:
         self.arrays.reserve(n)
@@ -164,7 +178,12 @@ class ShardWorker:
             for t in range(self.n_shards):
                 mine = owner == t
                 parts[t].append(
-                    {"packed": packed[mine], "key": key[mine], "terminated": terminated[keep][mine], "req": req[mine]}
+                    {
+                        "packed": packed[mine],
+                        "key": key[mine],
+                        "terminated": terminated[keep][mine],
+                        "req": req[mine],
+                    }
                 )
             srcs.append(src[keep])
             acts_all.append(acts[keep])
@@ -178,7 +197,11 @@ class ShardWorker:
     def resolve(self, *incoming: dict[str, NDArray[Any]]) -> list[Any]:
         """Ids (lid * S + shard) for the boards each source sent; last, this shard's new nodes."""
         sizes = [len(part["key"]) for part in incoming]
-        packed = np.concatenate([p["packed"] for p in incoming]) if incoming else np.zeros((0, self.codec.n_words), np.uint64)
+        packed = (
+            np.concatenate([p["packed"] for p in incoming])
+            if incoming
+            else np.zeros((0, self.codec.n_words), np.uint64)
+        )
         key = _cat([p["key"] for p in incoming], np.int64)
         terminated = _cat([p["terminated"] for p in incoming], np.bool_)
         order = np.argsort(key, kind="stable")  # the first discoverer first, as in one process
@@ -225,7 +248,15 @@ class ShardWorker:
 
     def export(self) -> dict[str, NDArray[Any]]:
         n, arrays = self.arrays.n, self.arrays
-        names = ("terminal", "expanded", "depth", "edge_reward", "edge_terminated", "edge_confidence", "edge_flags")
+        names = (
+            "terminal",
+            "expanded",
+            "depth",
+            "edge_reward",
+            "edge_terminated",
+            "edge_confidence",
+            "edge_flags",
+        )
         import resource
 
         return {
@@ -235,9 +266,6 @@ class ShardWorker:
             "code": self.code[:n],
             **{name: getattr(arrays, name)[:n] for name in names},
         }
-
-    _level = 0
-    _req: list[NDArray[np.int64]] = []
 
 
 def _cat(parts: list[NDArray[Any]], dtype: Any) -> NDArray[Any]:
@@ -289,8 +317,8 @@ def build_graph_ray(
     codec = BoardCodec.for_values(start.shape, n_values)
     start_ray(ray_config)
     s = ray_config.workers
-    actor = ray.remote(num_cpus=ray_config.cpus_per_worker)(ShardWorker)
-    workers = [actor.remote(t, s, codec, n_actions, config, sources) for t in range(s)]
+    actor: Any = ray.remote(num_cpus=ray_config.cpus_per_worker)(ShardWorker)
+    workers: list[Any] = [actor.remote(t, s, codec, n_actions, config, sources) for t in range(s)]
     try:
         owner = int(hash_rows(codec.pack(start[None]))[0] % np.uint64(s))
         ray.get(workers[owner].seed.remote(start))
@@ -318,7 +346,9 @@ def build_graph_ray(
                     f"got {config.max_nodes} for at least {n_total + len(every)}"
                 )
             bounds = np.cumsum([0, *counts])
-            frontier = sum(ray.get([workers[t].assign.remote(gids[bounds[t] : bounds[t + 1]]) for t in range(s)]))
+            frontier = sum(
+                ray.get([workers[t].assign.remote(gids[bounds[t] : bounds[t + 1]]) for t in range(s)])
+            )
             n_total += len(every)
             depth += 1
             if progress is not None:
@@ -341,8 +371,13 @@ def _assemble(
     """One graph from the shards' arrays, every node at its global id."""
     s = len(parts)
     packed = np.zeros((n, codec.n_words), dtype=np.uint64)
-    node = {"terminal": np.bool_, "expanded": np.bool_, "depth": np.int32}
-    edge = {"edge_reward": parts[0]["edge_reward"].dtype, "edge_terminated": np.bool_, "edge_confidence": np.float16, "edge_flags": np.uint8}
+    node: dict[str, Any] = {"terminal": np.bool_, "expanded": np.bool_, "depth": np.int32}
+    edge: dict[str, Any] = {
+        "edge_reward": parts[0]["edge_reward"].dtype,
+        "edge_terminated": np.bool_,
+        "edge_confidence": np.float16,
+        "edge_flags": np.uint8,
+    }
     if any(p["edge_reward"].dtype == np.float32 for p in parts):
         edge["edge_reward"] = np.dtype(np.float32)
     arrays: dict[str, NDArray[Any]] = {k: np.zeros(n, dtype=d) for k, d in node.items()}
@@ -370,7 +405,12 @@ def _assemble(
         "max_depth": config.max_depth,
         **(info or {}),
     }
-    graph = ImaginedGraph(boards=PackedBoards(codec, packed), successors=successors, info=graph_info, **arrays)  # type: ignore[arg-type]
+    graph = ImaginedGraph(
+        boards=PackedBoards(codec, packed),
+        successors=successors,
+        info=graph_info,
+        **arrays,  # type: ignore[arg-type]
+    )
     graph._index = BoardIndex(codec, packed, n)
     graph.info["worker_peak_rss"] = [int(p["peak_rss"][0]) for p in parts]
     return graph

@@ -218,7 +218,10 @@ class ImaginedGraph:
         arrays: dict[str, Any] = {
             "meta": np.frombuffer(meta.encode(), dtype=np.uint8),
             "boards": np.asarray(self.boards),
-            **{k: (np.asarray(v, np.float32) if v.dtype == np.float16 else v) for k, v in self._arrays().items()},
+            **{
+                k: (np.asarray(v, np.float32) if v.dtype == np.float16 else v)
+                for k, v in self._arrays().items()
+            },
         }
         np.savez(tmp, **arrays)
         os.replace(tmp, target)

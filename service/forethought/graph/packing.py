@@ -124,14 +124,16 @@ def hash_rows(rows: NDArray[np.uint64]) -> NDArray[np.uint64]:
 
 @numba.njit(cache=True)
 def _same(a: NDArray[np.uint64], b: NDArray[np.uint64]) -> bool:
-    for w in range(len(a)):
+    for w in range(len(a)):  # noqa: SIM110 - an explicit loop compiles to a tight compare in numba
         if a[w] != b[w]:
             return False
     return True
 
 
 @numba.njit(cache=True)
-def _lookup(table: NDArray[np.int32], stored: NDArray[np.uint64], keys: NDArray[np.uint64]) -> NDArray[np.int64]:
+def _lookup(
+    table: NDArray[np.int32], stored: NDArray[np.uint64], keys: NDArray[np.uint64]
+) -> NDArray[np.int64]:
     mask = np.uint64(len(table) - 1)
     out = np.empty(len(keys), dtype=np.int64)
     for i in range(len(keys)):
@@ -270,7 +272,7 @@ class BoardIndex(Mapping[bytes, int]):
             raise KeyError(key)
         return node
 
-    def get(self, key: bytes, default: Any = None) -> Any:  # type: ignore[override]
+    def get(self, key: bytes, default: Any = None) -> Any:
         packed = self._key(key)
         if packed is None:
             return default

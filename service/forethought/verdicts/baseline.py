@@ -31,7 +31,7 @@ class GraphView(Protocol):
     """What a predicate may look at: the nodes of an imagined graph."""
 
     @property
-    def boards(self) -> NDArray[np.uint8]: ...  # (N, H, W)
+    def boards(self) -> Any: ...  # (N, H, W) uint8: an array, or packed boards indexed like one
 
     @property
     def terminal(self) -> NDArray[np.bool_]: ...  # (N,)
@@ -142,7 +142,9 @@ class CellEquals:
     def mask(self, graph: GraphView, named: dict[str, StatePredicate]) -> NDArray[np.bool_]:
         rows = np.array([r for r, _ in self.cells], dtype=np.intp)
         cols = np.array([c for _, c in self.cells], dtype=np.intp)
-        return _per_chunk(graph.boards, lambda chunk: np.asarray((chunk[:, rows, cols] == self.value).all(axis=1)))
+        return _per_chunk(
+            graph.boards, lambda chunk: np.asarray((chunk[:, rows, cols] == self.value).all(axis=1))
+        )
 
 
 @dataclass(frozen=True)
