@@ -68,23 +68,9 @@ def _adopt_level1(home: Path, spec_text: str, cache_dir: Path, log: Any) -> None
 
 def query_latency(home: Path, n: int, log: Any) -> dict[str, Any]:
     """p50/p99 of single queries, level 1 next to level 0, over HTTP and zenoh."""
-    import zenoh
-
     from forethought.bench.scale import graph_folder
     from forethought.graph.imagined_graph import ImaginedGraph
     from forethought.pipeline import exact_graph, open_world, world_dir
-    from forethought.service.bench import (
-        RawHTTP,
-        _percentiles,
-        alternate,
-        free_port,
-        post_request,
-        start,
-        wait_http,
-        wait_zenoh,
-        zenoh_ask,
-        zenoh_session,
-    )
 
     home = home.resolve()
     folder = Path(tempfile.mkdtemp(prefix="forethought-scale-"))
@@ -111,20 +97,54 @@ def query_latency(home: Path, n: int, log: Any) -> dict[str, Any]:
         "level0": [json.dumps({"board": b.tolist()}).encode() for b in boards0],
         "level1": [json.dumps({"board": b.tolist()}).encode() for b in boards1],
     }
+    result: dict[str, Any] = {"states": {k: len(v) for k, v in bodies.items()}}
+    for label, cache_size in (("cached", None), ("uncached", 0)):
+        result[label] = _measure(home, folder, scenarios, cache_dir, bodies, n, cache_size, log)
+    # the headline: answers computed per query (no reply cache), where the graph's size could show
+    result["http"], result["zenoh"] = result["uncached"]["http"], result["uncached"]["zenoh"]
+    return result
+
+
+def _measure(
+    home: Path,
+    folder: Path,
+    scenarios: Path,
+    cache_dir: Path,
+    bodies: dict[str, list[bytes]],
+    n: int,
+    cache_size: int | None,
+    log: Any,
+) -> dict[str, Any]:
+    """One service start: single-query latencies per level and transport."""
+    import zenoh
+
+    from forethought.service.bench import (
+        RawHTTP,
+        _percentiles,
+        alternate,
+        free_port,
+        post_request,
+        start,
+        wait_http,
+        wait_zenoh,
+        zenoh_ask,
+        zenoh_session,
+    )
+
     http_port, zenoh_port = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zenoh_port}"
     argv = [sys.executable, "-m", "forethought.cli.main", "serve", "--port", str(http_port)]
     argv += ["--zenoh-listen", endpoint, "--home", str(home), "--no-defaults", "--scenarios", str(scenarios)]
-    service = start(
-        "service",
-        argv,
-        folder,
-        {"FORETHOUGHT_LOG_LEVEL": "warning", "FORETHOUGHT_GRAPH_CACHE_DIR": str(cache_dir)},
-    )
+    env = {"FORETHOUGHT_LOG_LEVEL": "warning", "FORETHOUGHT_GRAPH_CACHE_DIR": str(cache_dir)}
+    if cache_size is not None:
+        env["FORETHOUGHT_ANSWER_CACHE_SIZE"] = str(cache_size)
+    service = start("service" if cache_size is None else f"service-cache-{cache_size}", argv, folder, env)
     session = None
     try:
+        cache = "default" if cache_size is None else cache_size
         log(
-            f"starting the service with levels 0 and 1 (HTTP {http_port}, zenoh {endpoint}); logs in {folder}"
+            f"service with levels 0 and 1, answer cache {cache} "
+            f"(HTTP {http_port}, {endpoint}); logs in {folder}"
         )
         wait_http(http_port, "/readyz", 1800, service)
         session = zenoh_session([endpoint])
@@ -157,7 +177,7 @@ def query_latency(home: Path, n: int, log: Any) -> dict[str, Any]:
             payloads = bodies[name]
             return lambda i: zenoh_ask(session, keys[name], payloads[i % len(payloads)], encoding)[0]
 
-        result: dict[str, Any] = {"states": {k: len(v) for k, v in bodies.items()}, "sources": sources}
+        result: dict[str, Any] = {"sources": sources, "answer_cache_size": cache_size}
         for transport, ask in (("http", http_ask), ("zenoh", zenoh_query)):
             warm = max(len(bodies["level1"]), len(bodies["level0"]))
             alternate({"level0": ask("level0"), "level1": ask("level1")}, warm)  # warm-up pass
