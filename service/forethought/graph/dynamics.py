@@ -83,20 +83,25 @@ class ObservedTransitions:
     """
 
     def __init__(self, dataset: TransitionDataset) -> None:
-        distinct = dataset.distinct()
-        self._data = distinct
-        n = len(distinct)
-        obs = np.ascontiguousarray(distinct.obs, dtype=np.uint8)
-        top = int(max(obs.max(initial=0), np.asarray(distinct.next_obs).max(initial=0))) + 1
+        obs = np.ascontiguousarray(dataset.obs, dtype=np.uint8)
+        actions = np.asarray(dataset.actions, dtype=np.int64)
+        n = len(obs)
+        top = int(max(obs.max(initial=0), np.asarray(dataset.next_obs).max(initial=0))) + 1
         self._codec = BoardCodec.for_values(tuple(obs.shape[1:]), top)
-        self._n_actions = int(np.asarray(distinct.actions).max(initial=-1)) + 1
-        packed = self._codec.pack(obs) if n else np.zeros((0, self._codec.n_words), np.uint64)
+        self._n_actions = int(actions.max(initial=-1)) + 1
+        # Boards deduplicated by the hash index (linear time), then pairs by (board id, action):
+        # the first occurrence of each pair is kept, as ``TransitionDataset.distinct`` does.
         index = BoardIndex(self._codec, np.empty((n, self._codec.n_words), np.uint64), 0)
-        board_ids, _ = index.insert_packed(packed, np.ones(n, bool), n)
+        board_ids = np.zeros(0, dtype=np.int64)
+        if n:
+            board_ids, _ = index.insert_packed(self._codec.pack(obs), np.ones(n, bool), n)
+        _, first = np.unique(board_ids * max(1, self._n_actions) + actions, return_index=True)
+        first.sort()
+        self._data = dataset.take(first)
         self._index = index
         self._row = np.full((index.n, max(1, self._n_actions)), -1, dtype=np.int64)
-        self._row[board_ids, np.asarray(distinct.actions, dtype=np.int64)] = np.arange(n)
-        self._count = n
+        self._row[board_ids[first], actions[first]] = np.arange(len(first))
+        self._count = len(first)
 
     def __len__(self) -> int:
         return self._count
