@@ -75,6 +75,9 @@ def start_ray(config: RayConfig) -> None:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if config.address is None:
         os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # inherited by Ray's processes
+        # Ray renices its workers to 15; here they are the build itself, not background help,
+        # so they run at the priority a single-process build would have.
+        os.environ.setdefault("RAY_worker_niceness", "0")
     import ray
     import ray._private.ray_constants as ray_constants
 
