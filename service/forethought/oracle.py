@@ -147,9 +147,7 @@ class Oracle:
     def safe_mask_batch(self, boards: Any) -> tuple[NDArray[np.int8], list[StateSource]]:
         """(B, A) int8 safe masks for a batch of boards, and where each came from. Fast path."""
         checked = self._check_batch(boards)
-        flat = checked.reshape(len(checked), -1)
-        index = self.graph.index
-        ids = np.fromiter((index.get(r.tobytes(), -1) for r in flat), dtype=np.int64, count=len(flat))
+        ids = self.graph.find_many(checked)  # one vectorized pass over the hash index
         masks = np.zeros((len(checked), self.n_actions), dtype=np.int8)
         hit = ids >= 0
         masks[hit] = self.table.safe[ids[hit]]
