@@ -320,7 +320,7 @@ def run_scale_bench(args: argparse.Namespace, log: Log) -> dict[str, Any]:
     if args.scale_queries:
         from forethought.bench.scale_queries import query_latency
 
-        result["queries"] = query_latency(home, args.scale_queries, log)
+        result["queries"] = query_latency(home, args.scale_queries, log, exact=args.scale_exact_level1)
     result["table"] = format_table(result)
     return result
 
@@ -372,6 +372,12 @@ def add_scale_bench_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=2000,
         help="single queries per level and transport (0: skip the service)",
+    )
+    group.add_argument(
+        "--scale-exact-level1",
+        dest="scale_exact_level1",
+        action="store_true",
+        help="serve level 1's exact graph (same size and storage) instead of the learned one",
     )
 
 

@@ -32,20 +32,19 @@ baselines = [{{ kind = "safe", states = {{ kind = "named", name = "boxes_at_star
 [[scenario]]
 name = "sokoban-1"
 world = "{level1}"
-model = {{ kind = "artifact", path = "{model}", transitions = "{transitions}" }}
+model = {model}
 bounds = {{ max_nodes = 10000000 }}
 baselines = [{{ kind = "safe", states = {{ kind = "named", name = "boxes_at_start" }} }}]
 """
 
 
-def _adopt_level1(home: Path, spec_text: str, cache_dir: Path, log: Any) -> None:
+def _adopt_level1(home: Path, spec_text: str, cache_dir: Path, exact: bool, log: Any) -> None:
     """Put the built level-1 graph into the service's cache under the service's own key."""
     import tomllib
 
-    from forethought.bench.scale import graph_folder
     from forethought.pipeline import open_world
     from forethought.service.cache import GraphCache, graph_key
-    from forethought.service.registry import start_board
+    from forethought.service.scenarios import start_board
     from forethought.service.world_models import WorldModels
     from forethought_client.wire import ScenarioSpec
 
@@ -62,33 +61,48 @@ def _adopt_level1(home: Path, spec_text: str, cache_dir: Path, log: Any) -> None
         max_depth=spec.bounds.max_depth,
         confidence_threshold=spec.bounds.confidence_threshold,
     )
-    target = GraphCache(cache_dir).adopt(key, graph_folder(home, LEVEL1, False, "single"))
+    target = GraphCache(cache_dir).adopt(key, _level1_folder(home, exact))
     log(f"level-1 graph adopted into the service cache as {target.name}")
 
 
-def query_latency(home: Path, n: int, log: Any) -> dict[str, Any]:
-    """p50/p99 of single queries, level 1 next to level 0, over HTTP and zenoh."""
+def _level1_folder(home: Path, exact: bool) -> Path:
+    """The level-1 graph to serve: the learned one (single-process build, else the Ray one)."""
     from forethought.bench.scale import graph_folder
+
+    if exact:
+        return graph_folder(home, LEVEL1, True, "single")
+    single = graph_folder(home, LEVEL1, False, "single")
+    return single if single.exists() else graph_folder(home, LEVEL1, False, "ray")
+
+
+def query_latency(home: Path, n: int, log: Any, exact: bool = False) -> dict[str, Any]:
+    """p50/p99 of single queries, level 1 next to level 0, over HTTP and zenoh.
+
+    Args:
+        exact: serve level 1's exact graph (model ``exact``) instead of the learned one: the
+            same size and storage, for when the learned graph is not built yet.
+    """
     from forethought.graph.imagined_graph import ImaginedGraph
     from forethought.pipeline import exact_graph, open_world, world_dir
 
     home = home.resolve()
     folder = Path(tempfile.mkdtemp(prefix="forethought-scale-"))
     level1_dir = world_dir(home, LEVEL1)
-    spec_text = _SCENARIOS.format(
-        level0=LEVEL0,
-        level1=LEVEL1,
-        model=level1_dir / "model",
-        transitions=level1_dir / "transitions.npz",
+    model = (
+        '{ kind = "exact" }'
+        if exact
+        else f'{{ kind = "artifact", path = "{level1_dir / "model"}", '
+        f'transitions = "{level1_dir / "transitions.npz"}" }}'
     )
+    spec_text = _SCENARIOS.format(level0=LEVEL0, level1=LEVEL1, model=model)
     scenarios = folder / "scenarios.toml"
     scenarios.write_text(spec_text)
     cache_dir = folder / "graph-cache"
-    _adopt_level1(home, spec_text, cache_dir, log)
+    _adopt_level1(home, spec_text, cache_dir, exact, log)
     rng = np.random.default_rng(0)
     level0 = exact_graph(open_world(LEVEL0))
     boards0 = np.asarray(level0.boards)[level0.expanded]
-    level1 = ImaginedGraph.open(graph_folder(home, LEVEL1, False, "single"), verify=False)
+    level1 = ImaginedGraph.open(_level1_folder(home, exact), verify=False)
     pick = rng.choice(
         np.flatnonzero(np.asarray(level1.expanded)), size=min(2000, level1.n_nodes), replace=False
     )
@@ -97,7 +111,10 @@ def query_latency(home: Path, n: int, log: Any) -> dict[str, Any]:
         "level0": [json.dumps({"board": b.tolist()}).encode() for b in boards0],
         "level1": [json.dumps({"board": b.tolist()}).encode() for b in boards1],
     }
-    result: dict[str, Any] = {"states": {k: len(v) for k, v in bodies.items()}}
+    result: dict[str, Any] = {
+        "states": {k: len(v) for k, v in bodies.items()},
+        "level1_graph": str(_level1_folder(home, exact)),
+    }
     for label, cache_size in (("cached", None), ("uncached", 0)):
         result[label] = _measure(home, folder, scenarios, cache_dir, bodies, n, cache_size, log)
     # the headline: answers computed per query (no reply cache), where the graph's size could show
