@@ -352,12 +352,16 @@ def format_table(result: dict[str, Any]) -> str:
         lines.append(f"level {level}: Ray build identical to the single-process build: {same}")
     queries = result.get("queries")
     if queries:
-        for transport in ("http", "zenoh"):
-            q = queries[transport]
-            lines.append(
-                f"query p50 {transport}: level 0 {q['level0_p50_ms']:.3f} ms, "
-                f"level 1 {q['level1_p50_ms']:.3f} ms, ratio {q['ratio']:.3f} (target <= 1.2)"
-            )
+        for mode in ("cached", "uncached"):
+            for transport in ("http", "zenoh"):
+                q = queries[mode][transport]
+                small = q.get("level1_small_p50_ms")
+                lines.append(
+                    f"query p50 {transport} ({mode}): level 0 {q['level0_p50_ms']:.3f} ms, "
+                    f"level 1 {q['level1_p50_ms']:.3f} ms, ratio {q['ratio']:.3f} (target <= 1.2); "
+                    f"level 1 boards on a 60-node graph {small or 0:.3f} ms, "
+                    f"ratio {q.get('ratio_same_board', 0):.3f}"
+                )
     return "\n".join(lines)
 
 

@@ -35,7 +35,16 @@ world = "{level1}"
 model = {model}
 bounds = {{ max_nodes = 10000000 }}
 baselines = [{{ kind = "safe", states = {{ kind = "named", name = "boxes_at_start" }} }}]
+
+[[scenario]]
+name = "sokoban-1-small"
+world = "{level1}"
+model = {model}
+bounds = {{ max_nodes = {small} }}
+baselines = [{{ kind = "safe", states = {{ kind = "named", name = "boxes_at_start" }} }}]
 """
+SMALL = 60
+"""Nodes of the control graph: level 1's boards (and answers) at level 0's graph size."""
 
 
 def _adopt_level1(home: Path, spec_text: str, cache_dir: Path, exact: bool, log: Any) -> None:
@@ -94,7 +103,7 @@ def query_latency(home: Path, n: int, log: Any, exact: bool = False) -> dict[str
         else f'{{ kind = "artifact", path = "{level1_dir / "model"}", '
         f'transitions = "{level1_dir / "transitions.npz"}" }}'
     )
-    spec_text = _SCENARIOS.format(level0=LEVEL0, level1=LEVEL1, model=model)
+    spec_text = _SCENARIOS.format(level0=LEVEL0, level1=LEVEL1, model=model, small=SMALL)
     scenarios = folder / "scenarios.toml"
     scenarios.write_text(spec_text)
     cache_dir = folder / "graph-cache"
@@ -107,7 +116,11 @@ def query_latency(home: Path, n: int, log: Any, exact: bool = False) -> dict[str
         np.flatnonzero(np.asarray(level1.expanded)), size=min(2000, level1.n_nodes), replace=False
     )
     boards1 = level1.boards[np.sort(pick)]
+    # the control: a SMALL-node build holds the first SMALL nodes of the same breadth-first
+    # order and expands every non-terminal one of them (edges beyond the budget are missing)
+    boards1_small = level1.boards[np.flatnonzero(~np.asarray(level1.terminal[:SMALL]))]
     bodies = {
+        "level1_small": [json.dumps({"board": b.tolist()}).encode() for b in boards1_small],
         "level0": [json.dumps({"board": b.tolist()}).encode() for b in boards0],
         "level1": [json.dumps({"board": b.tolist()}).encode() for b in boards1],
     }
@@ -166,10 +179,15 @@ def _measure(
         wait_http(http_port, "/readyz", 1800, service)
         session = zenoh_session([endpoint])
         encoding = zenoh.Encoding.APPLICATION_JSON
-        paths = {"level0": "/v1/scenarios/sokoban-0", "level1": "/v1/scenarios/sokoban-1"}
+        paths = {
+            "level0": "/v1/scenarios/sokoban-0",
+            "level1": "/v1/scenarios/sokoban-1",
+            "level1_small": "/v1/scenarios/sokoban-1-small",
+        }
         keys = {
             "level0": "forethought/v1/sokoban-0/safe-actions",
             "level1": "forethought/v1/sokoban-1/safe-actions",
+            "level1_small": "forethought/v1/sokoban-1-small/safe-actions",
         }
         for name in keys:
             wait_zenoh(session, keys[name], bodies[name][0], encoding, 120)
@@ -181,10 +199,11 @@ def _measure(
             ]
             for name in bodies
         }
-        sources = {}
+        sources, reply_bytes = {}, {}
         for name in bodies:  # every queried state is answered from the graph
             _, answer = http.request(requests[name][0])
             sources[name] = json.loads(answer).get("source")
+            reply_bytes[name] = len(answer)
 
         def http_ask(name: str) -> Any:
             reqs = requests[name]
@@ -194,19 +213,27 @@ def _measure(
             payloads = bodies[name]
             return lambda i: zenoh_ask(session, keys[name], payloads[i % len(payloads)], encoding)[0]
 
-        result: dict[str, Any] = {"sources": sources, "answer_cache_size": cache_size}
+        result: dict[str, Any] = {
+            "sources": sources,
+            "reply_bytes": reply_bytes,
+            "answer_cache_size": cache_size,
+        }
         for transport, ask in (("http", http_ask), ("zenoh", zenoh_query)):
-            warm = max(len(bodies["level1"]), len(bodies["level0"]))
-            alternate({"level0": ask("level0"), "level1": ask("level1")}, warm)  # warm-up pass
-            log(f"single queries over {transport}: {n} per level, alternating blocks")
-            series = alternate({"level0": ask("level0"), "level1": ask("level1")}, n)
+            targets = {name: ask(name) for name in bodies}
+            alternate(targets, max(len(v) for v in bodies.values()))  # warm-up pass
+            log(f"single queries over {transport}: {n} per scenario, alternating blocks")
+            series = alternate(targets, n)
             p0, p1 = _percentiles(series["level0"]), _percentiles(series["level1"])
+            ps = _percentiles(series["level1_small"])
             result[transport] = {
                 "level0": p0,
                 "level1": p1,
+                "level1_small": ps,
                 "level0_p50_ms": p0["p50_us"] / 1e3,
                 "level1_p50_ms": p1["p50_us"] / 1e3,
+                "level1_small_p50_ms": ps["p50_us"] / 1e3,
                 "ratio": p1["p50_us"] / p0["p50_us"],
+                "ratio_same_board": p1["p50_us"] / ps["p50_us"],
             }
         http.close()
         return result
