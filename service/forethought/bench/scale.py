@@ -305,11 +305,11 @@ def run_scale_bench(args: argparse.Namespace, log: Log) -> dict[str, Any]:
     evaluations = {}
     for level in levels:
         world = LEVELS[level]
-        if (
-            graph_folder(home, world, False, "single").exists()
-            and graph_folder(home, world, True, "single").exists()
-        ):
-            evaluations[level] = evaluate(world, home, "single", log)
+        if not graph_folder(home, world, True, "single").exists():
+            continue
+        for engine in ("single", "ray"):  # the learned graph of each engine that built one
+            if graph_folder(home, world, False, engine).exists():
+                evaluations[f"{level} {engine}"] = evaluate(world, home, engine, log)
     identical = {}
     for level in levels:
         world = LEVELS[level]
