@@ -200,9 +200,7 @@ class Oracle:
 
     def _node_ids(self, checked: NDArray[np.uint8]) -> NDArray[np.int64]:
         """(B,) graph node ids of checked boards, -1 where the graph does not hold the board."""
-        flat = checked.reshape(len(checked), -1)
-        index = self.graph.index
-        return np.fromiter((index.get(r.tobytes(), -1) for r in flat), dtype=np.int64, count=len(flat))
+        return self.graph.find_many(checked)  # one vectorized pass over the hash index
 
     def _check_batch(self, boards: Any) -> NDArray[np.uint8]:
         description = self.description
