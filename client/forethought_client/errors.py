@@ -132,6 +132,10 @@ class ProblemError(ClientError):
         self.status = problem.status
         self.code = problem.code
 
+    def __reduce__(self) -> tuple[type[ProblemError], tuple[Problem]]:
+        # Rebuilt from the problem, not the message (exceptions cross process boundaries pickled).
+        return (type(self), (self.problem,))
+
 
 class RequestRejectedError(ProblemError):
     """A 4xx problem: the request is wrong (bad board, unknown scenario). Never retried, and a

@@ -186,7 +186,8 @@ class Oracle:
         graph = self.graph
         successors = np.where(hit[:, None], graph.successors[np.where(hit, ids, 0)], -1)  # (B, A)
         has_next = successors >= 0
-        next_boards = graph.boards[np.where(has_next, successors, 0)]  # (B, A, H, W)
+        gathered = graph.boards[np.where(has_next, successors, 0).reshape(-1)]  # (B * A, H, W)
+        next_boards = np.array(gathered, dtype=np.uint8).reshape(count, n_actions, *gathered.shape[1:])
         next_boards[~has_next] = 0
         masks = np.zeros((count, n_actions), dtype=np.int8)
         masks[hit] = self.table.safe[ids[hit]]

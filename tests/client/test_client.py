@@ -263,3 +263,15 @@ def test_the_async_twin_builds_the_same_requests() -> None:
 
     assert asyncio.run(run()) == expected
     assert async_seen == sync_seen
+
+
+def test_problem_errors_survive_pickling() -> None:
+    # A learner in a worker process raises them across the process boundary.
+    import pickle
+
+    from forethought_client.errors import ServerError
+    from forethought_client.wire import Problem
+
+    error = ServerError(Problem(type="about:blank", title="Boom", status=500, code="internal", detail="d"))
+    again = pickle.loads(pickle.dumps(error))
+    assert type(again) is ServerError and again.status == 500 and str(again) == str(error)
