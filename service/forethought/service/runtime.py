@@ -247,13 +247,7 @@ class ScenarioRuntime:
 
     def nodes_of(self, boards: NDArray[np.uint8]) -> NDArray[np.int64]:
         """(B,) node ids of checked boards, -1 where the graph does not hold the board."""
-        count = len(boards)
-        size = self.height * self.width
-        raw = np.ascontiguousarray(boards).tobytes()
-        get = self._index.get
-        return np.fromiter(
-            (get(raw[i * size : (i + 1) * size], -1) for i in range(count)), dtype=np.int64, count=count
-        )
+        return self.oracle.graph.find_many(boards)  # one vectorized pass over the hash index
 
     def masks_cached(self, boards: NDArray[np.uint8]) -> MaskBatch:
         """Masks of checked boards from the graph; rows outside it are left ``pending``."""
