@@ -501,7 +501,13 @@ def test_a_corrupted_cache_file_is_rebuilt_not_served(
         wait_ready(client)
         assert client.post("/v1/scenarios/sokoban-0/safe-actions", json={"board": start}).json() == expected
         assert metric(client, 'forethought_graph_cache_total{layer="disk",result="corrupt"}') == 1
-        assert metric(client, 'forethought_graph_cache_total{layer="disk",result="hit"}') == 4
+        # The other four scenarios come from disk; runtimes may still be loading after readiness
+        # (ready means built on disk), so wait for their loads rather than race them.
+        deadline = time.monotonic() + 30.0
+        hits = 'forethought_graph_cache_total{layer="disk",result="hit"}'
+        while metric(client, hits) < 4 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert metric(client, hits) == 4
     assert path.with_name(path.name + ".corrupt").exists()
 
 
