@@ -8,6 +8,7 @@ import pytest
 from forethought.errors import ActionOutOfRangeError, BoardShapeError, CellValueError
 from forethought.graph.build import BuildConfig, build_graph
 from forethought.graph.dynamics import ExactDynamics
+from forethought.graph.imagined_graph import ImaginedGraph
 from forethought.oracle import Oracle
 from forethought.pipeline import exact_graph, make_oracle, open_world, stripping_of
 from forethought.verdicts.verdicts import Reason
@@ -41,7 +42,8 @@ def test_batch_masks_equal_single_answers(full: Oracle) -> None:
         assert full.safe_actions(board).safe_mask.tolist() == mask.tolist()
 
 
-def test_verdict_arrays_equal_single_answers_in_and_outside_the_graph(full: Oracle) -> None:
+def shallow_oracle() -> tuple[Oracle, ImaginedGraph]:
+    """An oracle whose graph stops 2 steps from the start, expanding the rest on demand."""
     env = open_world(SOKOBAN)
     dynamics = ExactDynamics(env)
     shallow = build_graph(env.start_board, dynamics, 4, BuildConfig(max_depth=2, exact=True))
@@ -54,6 +56,11 @@ def test_verdict_arrays_equal_single_answers_in_and_outside_the_graph(full: Orac
         dynamics=dynamics,
         validity=env.valid_transitions,
     )
+    return oracle, shallow
+
+
+def test_verdict_arrays_equal_single_answers_in_and_outside_the_graph(full: Oracle) -> None:
+    oracle, _ = shallow_oracle()
     boards = full.graph.boards[full.graph.expanded]
     batch = oracle.verdict_arrays(boards)
     assert set(batch.sources) == {"graph", "expanded"}
@@ -68,17 +75,7 @@ def test_verdict_arrays_equal_single_answers_in_and_outside_the_graph(full: Orac
 
 def test_a_state_outside_the_graph_is_expanded_on_demand_and_cached() -> None:
     env = open_world(SOKOBAN)
-    dynamics = ExactDynamics(env)
-    shallow = build_graph(env.start_board, dynamics, 4, BuildConfig(max_depth=2, exact=True))
-    oracle = Oracle(
-        description=env.description,
-        graph=shallow,
-        baselines=[env.default_baseline()],
-        named=env.predicates(),
-        stripping=stripping_of(env),
-        dynamics=dynamics,
-        validity=env.valid_transitions,
-    )
+    oracle, shallow = shallow_oracle()
     full = make_oracle(env, exact_graph(env), None, None)
     deep = [b for b in full.graph.boards[full.graph.expanded] if shallow.find(b) is None]
     assert len(deep) > 10

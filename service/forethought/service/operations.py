@@ -204,8 +204,8 @@ def prepare(
     raise UnknownOperationError(f"no operation {operation!r}; operations: {list(QUERY_OPERATIONS)}")
 
 
-def _next_reply(runtime: ScenarioRuntime, boards: NDArray[np.uint8]) -> Reply:
-    verdicts = runtime.verdict_arrays(boards)
+def _next_reply(runtime: ScenarioRuntime, boards: NDArray[np.uint8], in_graph: bool) -> Reply:
+    verdicts = runtime.verdict_arrays(boards, in_graph)
     codes = np.array([SOURCES.index(s) for s in verdicts.sources], dtype=np.uint8)
     payload = encode_masks_next(verdicts.safe_masks, codes, verdicts.has_next, verdicts.next_boards)
     n_safe = int(np.count_nonzero(verdicts.safe_masks))
@@ -219,9 +219,9 @@ def _prepare_masks(runtime: ScenarioRuntime, body: bytes, media_type: str | None
         _check_batch_size(len(raw), max_batch)
         boards = runtime.check_boards(raw)
         if np.all(runtime.nodes_of(boards) >= 0):
-            done = _next_reply(runtime, boards)
+            done = _next_reply(runtime, boards, in_graph=True)
             return Prepared(done, lambda: done)
-        return Prepared(None, partial(_next_reply, runtime, boards))
+        return Prepared(None, partial(_next_reply, runtime, boards, False))
     binary = kind == "binary"
     if binary:
         raw = _decode_binary(body, max_batch)

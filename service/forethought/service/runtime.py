@@ -266,10 +266,11 @@ class ScenarioRuntime:
             batch.sources[row] = SOURCE_CODE[verdict.source]
         return MaskBatch(batch.masks, batch.sources, batch.pending[:0])
 
-    def verdict_arrays(self, boards: NDArray[np.uint8]) -> BatchVerdicts:
-        """Masks and next states of checked boards (blocking for boards outside the graph)."""
-        if np.all(self.nodes_of(boards) >= 0):
-            return self.oracle.verdict_arrays(boards)  # reads only
+    def verdict_arrays(self, boards: NDArray[np.uint8], in_graph: bool) -> BatchVerdicts:
+        """Masks and next states of checked boards; ``in_graph``: the caller found every board in
+        the graph (reads only), else blocking, under the expansion lock."""
+        if in_graph:
+            return self.oracle.verdict_arrays(boards)
         with self._expand_lock:  # the oracle's on-demand expansion mutates its caches
             return self.oracle.verdict_arrays(boards)
 
