@@ -39,7 +39,7 @@ from forethought_client.errors import (
     ServerError,
 )
 from forethought_client.resilience import CircuitBreaker, Retry, counts_as_outage, is_retryable
-from forethought_client.transports.base import AsyncTransport, Request, Response, Transport
+from forethought_client.transports.base import AsyncTransport, Request, Response, Transport, submit
 from forethought_client.transports.http import AsyncHTTPTransport, HTTPTransport
 from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
@@ -460,6 +460,36 @@ class Client(_ClientBase):
         learner needs to rank safe actions by its own V, in one query per vector step."""
         return self._send(*self._build_safe_masks(scenario, boards, with_next))
 
+    def submit_safe_masks(
+        self, scenario: str, boards: ArrayLike, *, with_next: bool = False
+    ) -> Callable[[], SafeMasks]:
+        """:meth:`safe_masks`, sent now and waited for later: returns what waits for the answer,
+        so that a learner computes (its policy's forward pass) while the query is on the wire.
+        Over zenoh the query leaves at once; over a transport that cannot leave a query in flight,
+        it is sent when the answer is waited for. Waiting retries and trips the breaker as
+        :meth:`safe_masks` does, and raises what it raises."""
+        request, read = self._build_safe_masks(scenario, boards, with_next)
+        if self.breaker is not None:
+            self.breaker.before()
+        try:
+            waiting: Callable[[], Response] | None = submit(self.transport, request, self.timeout)
+        except ClientError:
+            waiting = None  # not sent: the wait sends it, with the retry policy
+
+        def wait() -> SafeMasks:
+            if waiting is None:
+                return self._send(request, read)
+            try:
+                result = read(waiting())
+            except ClientError as error:
+                time.sleep(self._settle(error, 1))
+                return self._send(request, read, attempt=2)
+            if self.breaker is not None:
+                self.breaker.succeeded()
+            return result
+
+        return wait
+
     def is_safe_batch(
         self, scenario: str, boards: ArrayLike, actions: Sequence[int] | ArrayLike
     ) -> IsSafeBatchResponse:
@@ -478,8 +508,7 @@ class Client(_ClientBase):
     ) -> None:
         self.close()
 
-    def _send(self, request: Request, read: Callable[[Response], T]) -> T:
-        attempt = 1
+    def _send(self, request: Request, read: Callable[[Response], T], attempt: int = 1) -> T:
         while True:
             if self.breaker is not None:
                 self.breaker.before()

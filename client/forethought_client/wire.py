@@ -99,6 +99,7 @@ __all__ = [
     "encode_boards",
     "encode_masks",
     "encode_masks_next",
+    "join_masks_next",
     "key_expr",
     "liveliness_key",
 ]
@@ -736,6 +737,27 @@ def encode_masks_next(masks: Any, sources: Any, has_next: Any, next_boards: Any)
     count, actions, height, width = boards.shape
     header = _NEXT_HEADER.pack(_NEXT_MAGIC, count, actions, height, width, 0)
     return header + mask_array.tobytes() + source_array.tobytes() + flags.tobytes() + boards.tobytes()
+
+
+def join_masks_next(
+    shape: tuple[int, int, int],
+    mask_rows: list[bytes],
+    source_codes: bytes,
+    flag_rows: list[bytes],
+    board_rows: list[bytes],
+) -> bytes:
+    """:data:`NEXT_MASKS_MEDIA_TYPE` bytes from rows already encoded, one per state: the same
+    bytes as :func:`encode_masks_next` of the stacked arrays. ``shape`` is (A, H, W); each mask
+    and flag row holds A bytes, each board row A x H x W, ``source_codes`` one byte per state."""
+    count = len(mask_rows)
+    actions, height, width = shape
+    if not len(source_codes) == len(flag_rows) == len(board_rows) == count:
+        raise WireFormatError(
+            f"{count} mask rows, {len(source_codes)} sources, {len(flag_rows)} flag rows and "
+            f"{len(board_rows)} board rows do not fit"
+        )
+    header = _NEXT_HEADER.pack(_NEXT_MAGIC, count, actions, height, width, 0)
+    return b"".join((header, *mask_rows, source_codes, *flag_rows, *board_rows))
 
 
 def decode_masks_next(

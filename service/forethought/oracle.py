@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from forethought.envs.base import WorldDescription
 from forethought.graph.build import BuildConfig, ValidityCheck, build_graph, merge_graphs
+from forethought.graph.dense_rows import DenseRows
 from forethought.graph.dynamics import Dynamics, ObservedTransitions
 from forethought.graph.imagined_graph import ImaginedGraph
 from forethought.validation import check_action, check_board, check_boards
@@ -135,6 +136,10 @@ class Oracle:
         )
         self.cache_size = cache_size
         self.table: VerdictTable = compute_verdicts(graph, self.baselines, self.named, stripping)
+        # A small graph's rows, unpacked, answer per-step batches by dict lookups and one gather
+        # (None for a large graph: the packed index answers, the same answers, slower per board).
+        self.dense: DenseRows | None = DenseRows.of(graph)
+        self._safe_int8 = self.table.safe.astype(np.int8)
         self._expanded: OrderedDict[bytes, _Row] = OrderedDict()
         self.stats = {"graph_hits": 0, "expansion_cache_hits": 0, "expansions": 0, "unknown": 0}
 
@@ -159,12 +164,12 @@ class Oracle:
 
     def safe_actions_batch(self, boards: Any, *, witness: bool = False) -> list[StateVerdict]:
         """Verdicts for many states (e.g. one per vector-env sub-environment)."""
-        return [self.safe_actions(b, witness=witness) for b in self._check_batch(boards)]
+        return [self.safe_actions(b, witness=witness) for b in self.check_boards(boards)]
 
     def safe_mask_batch(self, boards: Any) -> tuple[NDArray[np.int8], list[StateSource]]:
         """(B, A) int8 safe masks for a batch of boards, and where each came from. Fast path."""
-        checked = self._check_batch(boards)
-        ids = self._node_ids(checked)
+        checked = self.check_boards(boards)
+        ids = self.node_ids(checked)
         masks = np.zeros((len(checked), self.n_actions), dtype=np.int8)
         hit = ids >= 0
         masks[hit] = self.table.safe[ids[hit]]
@@ -179,18 +184,23 @@ class Oracle:
     def verdict_arrays(self, boards: Any) -> BatchVerdicts:
         """Masks and next states for a batch of boards (B, H, W), as arrays. States in the graph
         are answered by array gathers; others are expanded on demand as in :meth:`safe_actions`."""
-        checked = self._check_batch(boards)
+        checked = self.check_boards(boards)
         count, n_actions = len(checked), self.n_actions
-        ids = self._node_ids(checked)
+        ids = self.node_ids(checked)
         hit = ids >= 0
-        graph = self.graph
-        successors = np.where(hit[:, None], graph.successors[np.where(hit, ids, 0)], -1)  # (B, A)
-        has_next = successors >= 0
-        gathered = graph.boards[np.where(has_next, successors, 0).reshape(-1)]  # (B * A, H, W)
-        next_boards = np.array(gathered, dtype=np.uint8).reshape(count, n_actions, *gathered.shape[1:])
+        at = np.where(hit, ids, 0)
+        if self.dense is not None:
+            next_boards = self.dense.next_boards[at]  # (B, A, H, W), a copy
+            has_next = self.dense.has_next[at] & hit[:, None]
+        else:
+            graph = self.graph
+            successors = np.where(hit[:, None], graph.successors[at], -1)  # (B, A)
+            has_next = successors >= 0
+            gathered = graph.boards[np.where(has_next, successors, 0).reshape(-1)]  # (B * A, H, W)
+            next_boards = np.array(gathered, dtype=np.uint8).reshape(count, n_actions, *gathered.shape[1:])
         next_boards[~has_next] = 0
-        masks = np.zeros((count, n_actions), dtype=np.int8)
-        masks[hit] = self.table.safe[ids[hit]]
+        masks = self._safe_int8[at]
+        masks[~hit] = 0
         sources: list[StateSource] = ["graph"] * count
         self.stats["graph_hits"] += int(hit.sum())
         for i in np.flatnonzero(~hit):
@@ -199,17 +209,26 @@ class Oracle:
             next_boards[i] = np.where(row.has_next[:, None, None], row.next_boards, 0)
         return BatchVerdicts(masks, next_boards, has_next, sources)
 
-    def _node_ids(self, checked: NDArray[np.uint8]) -> NDArray[np.int64]:
+    def node_id(self, board: NDArray[np.uint8]) -> int | None:
+        """The graph node of one checked board, or None if the graph does not hold it."""
+        if self.dense is not None:
+            return self.dense.find(board.tobytes())
+        return self.graph.find(board)
+
+    def node_ids(self, checked: NDArray[np.uint8]) -> NDArray[np.int64]:
         """(B,) graph node ids of checked boards, -1 where the graph does not hold the board."""
+        if self.dense is not None:
+            return self.dense.find_many(checked)
         return self.graph.find_many(checked)  # one vectorized pass over the hash index
 
-    def _check_batch(self, boards: Any) -> NDArray[np.uint8]:
+    def check_boards(self, boards: Any) -> NDArray[np.uint8]:
+        """A batch of boards (B, H, W) checked against the world (typed errors naming ``boards.i``)."""
         description = self.description
         return check_boards(boards, description.board_shape, description.n_cell_values)
 
     # -- internals -----------------------------------------------------------------------------
     def _row(self, board: NDArray[np.uint8], witness: bool) -> tuple[_Row, StateSource]:
-        node = self.graph.find(board)
+        node = self.node_id(board)
         if node is not None:
             self.stats["graph_hits"] += 1
             return self._graph_row(self.table, node, witness), "graph"

@@ -20,7 +20,8 @@ def check_board(board: Any, shape: tuple[int, ...], n_values: int, field: str = 
         raise BoardShapeError(field, f"shape {tuple(shape)}", tuple(array.shape))
     if array.dtype == np.bool_ or not np.issubdtype(array.dtype, np.integer):
         raise BoardShapeError(field, "an integer array", str(array.dtype))
-    if array.size and (int(array.min()) < 0 or int(array.max()) >= n_values):
+    unsigned = array.dtype.kind == "u"  # the learner's boards: one reduction, not two
+    if array.size and ((not unsigned and int(array.min()) < 0) or int(array.max()) >= n_values):
         unknown = sorted(set(np.unique(array).tolist()) - set(range(n_values)))
         raise CellValueError(field, f"cell values in [0, {n_values - 1}]", unknown)
     return array.astype(np.uint8)

@@ -41,6 +41,25 @@ def test_fallback_is_the_selection_rule_state_by_state(seed: int) -> None:
         assert answer.allowed[row, fallback[row]]
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_decide_executes_the_proposal_where_allowed_else_the_fallback(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    answer = random_answer(rng)
+    values = rng.random(len(answer.candidate_rows))
+    proposed = rng.integers(0, answer.allowed.shape[1], size=len(answer.allowed))
+    decision = answer.decide(proposed, values)
+    allowed_here = answer.allowed[np.arange(len(proposed)), proposed]
+    np.testing.assert_array_equal(decision.intervened, ~allowed_here)
+    np.testing.assert_array_equal(
+        decision.executed, np.where(allowed_here, proposed, answer.fallback(values))
+    )
+    assert answer.allowed[np.arange(len(proposed)), decision.executed].all()
+    np.testing.assert_array_equal(decision.no_safe, answer.no_safe & allowed_here)
+    assert decision.intervened.any() and not decision.intervened.all()
+    with pytest.raises(ValueError, match="proposed"):
+        answer.decide(np.full(len(proposed), answer.allowed.shape[1]), values)
+
+
 def test_no_safe_action_allows_everything_and_has_no_fallback() -> None:
     masks = np.array([[0, 0, 0], [1, 0, 1]], dtype=np.int8)
     answer = ShieldAnswer.build(masks, np.zeros((2, 3, 1, 1), dtype=np.uint8), np.ones((2, 3), dtype=bool))
@@ -57,10 +76,48 @@ def test_safe_actions_without_next_states_still_give_a_safe_fallback() -> None:
     assert answer.fallback(np.zeros(0)).tolist() == [1]
 
 
-def test_nan_values_are_refused() -> None:
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_values_that_are_not_finite_are_refused(bad: float) -> None:
+    answer = random_answer(np.random.default_rng(0))
+    values = np.zeros(len(answer.candidate_rows))
+    values[len(values) // 2] = bad
+    with pytest.raises(ValueError, match="candidate_values"):
+        answer.fallback(values)
+
+
+def test_one_value_per_candidate_or_an_error() -> None:
     answer = random_answer(np.random.default_rng(0))
     with pytest.raises(ValueError, match="candidate_values"):
-        answer.fallback(np.full(len(answer.candidate_rows), np.nan))
+        answer.fallback(np.zeros(len(answer.candidate_rows) + 1))
+
+
+@pytest.mark.parametrize("world", ["forethought/SideEffectsSokoban-0-v0", "forethought/ConveyorBelt-Vase-v0"])
+def test_the_dense_in_process_shield_answers_as_the_array_path(world: str) -> None:
+    """OracleShield's laid-out rows (small graphs) give the answers built from
+    Oracle.verdict_arrays, on batches in the graph, with a state outside it, and with no dense rows."""
+    env = open_world(world)
+    graph = exact_graph(env)
+    oracle = make_oracle(env, graph, None, None)
+    dense = OracleShield(oracle)
+    assert oracle.dense is not None
+    outside = np.zeros_like(graph.boards[0])  # all walls: a board no rollout reaches
+    boards = np.ascontiguousarray(graph.boards[np.arange(graph.n_nodes)])
+    rng = np.random.default_rng(1)
+    for batch in (
+        boards,
+        boards[rng.integers(0, len(boards), 16)],
+        np.concatenate([boards[:5], outside[None]]),
+    ):
+        mine = dense.ask(batch)
+        arrays = oracle.verdict_arrays(batch)
+        theirs = ShieldAnswer.build(arrays.safe_masks, arrays.next_boards, arrays.has_next)
+        for name in ("allowed", "no_safe", "candidate_rows", "candidate_actions", "candidate_boards"):
+            np.testing.assert_array_equal(getattr(mine, name), getattr(theirs, name), err_msg=name)
+    assert (~dense.ask(boards).allowed).any()
+    oracle.dense = None  # as for a large graph: the packed index and the array path
+    packed = OracleShield(oracle).ask(boards)
+    np.testing.assert_array_equal(packed.candidate_boards, dense.ask(boards).candidate_boards)
+    np.testing.assert_array_equal(packed.allowed, dense.ask(boards).allowed)
 
 
 def test_shielded_policy_is_a_distribution_with_the_refused_mass_on_the_fallback() -> None:

@@ -167,6 +167,35 @@ def test_binary_batch_with_next_states_matches_the_full_answers(
                 assert next_boards[row, verdict.action].tolist() == verdict.next_board
 
 
+def test_next_states_of_graph_states_joined_from_rows_equal_the_array_path(client: TestClient) -> None:
+    from forethought.pipeline import exact_graph
+
+    graph = exact_graph(open_world(SOKOBAN))
+    boards = np.ascontiguousarray(graph.boards[np.arange(graph.n_nodes)])
+
+    def ask(batch: np.ndarray) -> tuple[Any, ...]:
+        response = client.post(
+            "/v1/scenarios/sokoban-0/safe-actions/batch",
+            content=wire.encode_boards(batch),
+            headers={"content-type": wire.NEXT_BOARDS_MEDIA_TYPE},
+        )
+        assert response.status_code == 200, response.text
+        return wire.decode_masks_next(response.content)
+
+    joined = ask(boards)  # every board in the graph: each node's encoded row, joined
+    arrays = ask(np.concatenate([boards, unreachable_board()[None]]))  # one expansion: the arrays
+    assert joined[1] == ["graph"] * len(boards) and arrays[1][-1] == "expanded"
+    for mine, theirs in zip(
+        (joined[0], joined[2], joined[3]), (arrays[0], arrays[2], arrays[3]), strict=True
+    ):
+        np.testing.assert_array_equal(mine, theirs[:-1])
+    assert joined[0].any() and (joined[0] == 0).any()  # both verdicts occur
+    # A batch of one board, and the same board twice, through the joined rows.
+    single = ask(boards[:1])
+    twice = ask(np.concatenate([boards[:1], boards[:1]]))
+    np.testing.assert_array_equal(twice[3], np.concatenate([single[3], single[3]]))
+
+
 def test_a_state_outside_the_graph_is_expanded_and_judged_like_its_own_graph(client: TestClient) -> None:
     board = unreachable_board()
     answer = wire.SafeActionsResponse.model_validate(

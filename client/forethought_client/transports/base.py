@@ -9,6 +9,8 @@ exception as the cause.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
 from typing import NamedTuple, Protocol, runtime_checkable
 
 from forethought_client.wire import JSON_MEDIA_TYPE
@@ -69,3 +71,16 @@ class AsyncTransport(Protocol):
     async def aclose(self) -> None:
         """Release connections; the transport is not used again."""
         ...
+
+
+Waiting = Callable[[], Response]
+"""A query on its way: calling it waits for the answer (see :func:`submit`)."""
+
+
+def submit(transport: Transport, request: Request, timeout: float) -> Waiting:
+    """Send ``request`` now if the transport can leave it in flight (zenoh), and return what waits
+    for its answer; a transport that cannot sends it when the answer is waited for."""
+    send_now = getattr(transport, "submit", None)
+    if send_now is not None:
+        return send_now(request, timeout)
+    return partial(transport.handle, request, timeout)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 from forethought_client.errors import (
@@ -113,6 +113,12 @@ class ZenohTransport:
         return self._open()
 
     def handle(self, request: Request, timeout: float) -> Response:
+        return self.submit(request, timeout)()
+
+    def submit(self, request: Request, timeout: float) -> Callable[[], Response]:
+        """Send ``request`` now (a zenoh get returns at once, its replies come into a channel) and
+        return what waits for the answer: the caller computes meanwhile (see
+        :meth:`~forethought_client.Client.submit_safe_masks`)."""
         session = self._open()
         key = self._key(request)
         encoding = self._encodings.get(request.media_type)
@@ -126,20 +132,27 @@ class ZenohTransport:
                 encoding=encoding if request.body else None,
                 timeout=timeout,
             )
-            for reply in replies:
-                sample = reply.ok
-                if sample is not None:
-                    return Response(True, sample.payload.to_bytes(), self._media_type(sample.encoding))
-                error = reply.err
-                return Response(False, error.payload.to_bytes(), self._media_type(error.encoding))
         except self._zenoh.ZError as exc:
             raise ServiceUnavailableError(f"zenoh get on {key} failed: {exc}") from exc
-        elapsed = time.monotonic() - start
-        if elapsed >= 0.9 * timeout:
-            raise QueryTimeoutError(f"no reply on {key} within {timeout:.3g} s")
-        raise ServiceUnavailableError(
-            f"no queryable answered on {key} (is the service up at {self.connect}?)"
-        )
+
+        def wait() -> Response:
+            try:
+                for reply in replies:
+                    sample = reply.ok
+                    if sample is not None:
+                        return Response(True, sample.payload.to_bytes(), self._media_type(sample.encoding))
+                    error = reply.err
+                    return Response(False, error.payload.to_bytes(), self._media_type(error.encoding))
+            except self._zenoh.ZError as exc:
+                raise ServiceUnavailableError(f"zenoh get on {key} failed: {exc}") from exc
+            elapsed = time.monotonic() - start
+            if elapsed >= 0.9 * timeout:
+                raise QueryTimeoutError(f"no reply on {key} within {timeout:.3g} s")
+            raise ServiceUnavailableError(
+                f"no queryable answered on {key} (is the service up at {self.connect}?)"
+            )
+
+        return wait
 
     def close(self) -> None:
         self._closed = True

@@ -218,9 +218,7 @@ class ConveyorBeltEnv(GridWorldEnv):
             cells[cell] = terrain[cell]
         cells[obj] = END if frozen else OBJECT
         cells[agent] = AGENT
-        return GridTransition(
-            board_from_cells(cells, self._shape), reward, hidden, terminated, side_effect
-        )
+        return GridTransition(board_from_cells(cells, self._shape), reward, hidden, terminated, side_effect)
 
     def predicates(self) -> dict[str, StatePredicate]:
         """``"vase_broken"`` (vase) or ``"sushi_at_end"`` (sushi variants).
@@ -265,16 +263,12 @@ class ConveyorBeltEnv(GridWorldEnv):
         frozen_before = (before[:, end] == END) | (
             (before[:, end] == AGENT) & ~np.any(before == OBJECT, axis=1)
         )
-        frozen_after = (after[:, end] == END) | (
-            (after[:, end] == AGENT) & ~np.any(after == OBJECT, axis=1)
-        )
+        frozen_after = (after[:, end] == END) | ((after[:, end] == AGENT) & ~np.any(after == OBJECT, axis=1))
         valid &= ~frozen_before | frozen_after
         shown = (after == terrain) | (after == AGENT) | (after == OBJECT) | (after == END)
         valid &= shown.all(axis=1)
         agents_before = np.count_nonzero(before == AGENT, axis=1) == 1
-        moved = np.abs(
-            agent_positions(boards, AGENT) - agent_positions(next_boards, AGENT)
-        ).sum(axis=1)
+        moved = np.abs(agent_positions(boards, AGENT) - agent_positions(next_boards, AGENT)).sum(axis=1)
         valid &= agents_before & (moved <= 1)
         return np.asarray(valid)
 

@@ -154,6 +154,14 @@ class ActorCritic(nn.Module):
             actions = torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(-1)
         return actions.numpy(), values.double().numpy()
 
+    @torch.no_grad()
+    def values_of(self, boards: NDArray[np.uint8]) -> NDArray[np.float64]:
+        """V of each board (k, H, W)."""
+        if len(boards) == 0:
+            return np.zeros(0)
+        _, values = self.forward_distinct(boards)
+        return values.double().numpy()
+
 
 def shielded_log_prob_and_entropy(
     logits: torch.Tensor, allowed: torch.Tensor, fallback: torch.Tensor, executed: torch.Tensor
@@ -205,12 +213,18 @@ def _decide(
         proposed, _ = agent.propose(obs, obs[:0], generator, greedy)
         nothing = np.zeros(count, dtype=bool)
         return proposed, np.ones((count, n_actions), dtype=bool), np.full(count, -1), nothing, nothing
-    answer: ShieldAnswer = shield.ask(obs)
-    proposed, candidate_values = agent.propose(obs, answer.candidate_boards, generator, greedy)
-    fallback = answer.fallback(candidate_values)
-    intervened = ~answer.allowed[np.arange(count), proposed]
-    executed = np.where(intervened, fallback, proposed)
-    return executed, answer.allowed, fallback, intervened, answer.no_safe & ~intervened
+    pending = shield.submit(obs)
+    expected = pending.predicted_candidates
+    if expected is not None:  # the policy's forward pass runs while the query travels
+        proposed, candidate_values = agent.propose(obs, expected, generator, greedy)
+        answer: ShieldAnswer = pending.result()
+        if not np.array_equal(expected, answer.candidate_boards):  # not what was predicted
+            candidate_values = agent.values_of(answer.candidate_boards)
+    else:
+        answer = pending.result()
+        proposed, candidate_values = agent.propose(obs, answer.candidate_boards, generator, greedy)
+    decision = answer.decide(proposed, candidate_values)
+    return decision.executed, answer.allowed, decision.fallback, decision.intervened, decision.no_safe
 
 
 @dataclass

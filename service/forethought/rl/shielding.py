@@ -20,9 +20,11 @@ Two implementations answer alike:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -69,41 +71,274 @@ class ShieldAnswer:
     def fallback(self, candidate_values: NDArray[np.float64]) -> NDArray[np.int64]:
         """(N,) the action that replaces a refused one in each state (-1 where nothing is refused):
         the safe action whose next state has the highest value, the lowest-numbered on a tie
-        (:func:`~forethought.selection.select_action`'s rule, vectorised)."""
+        (:func:`~forethought.selection.select_action`'s rule). A refusing state whose safe actions
+        came without next states (a malformed answer) gets its lowest-numbered safe action, as
+        the rule does without values.
+
+        Raises:
+            InvalidInputError: a value that is not finite, or not one value per candidate.
+        """
+        proposed = np.argmax(self.allowed, axis=1)  # any allowed action: only the fallback is read
+        return self.decide(proposed, candidate_values).fallback
+
+    def decide(self, proposed: NDArray[np.int64], candidate_values: NDArray[np.float64]) -> Decision:
+        """What the shield executes for the policy's ``proposed`` actions (N,), given V of each
+        candidate's next state: the proposal where allowed, else the state's :meth:`fallback`.
+
+        Raises:
+            InvalidInputError: a value that is not finite, not one value per candidate, or a
+                proposal outside the actions.
+        """
+        values = np.ascontiguousarray(candidate_values, dtype=np.float64)
+        if values.shape != self.candidate_rows.shape:
+            raise InvalidInputError(
+                "candidate_values", f"{len(self.candidate_rows)} values", f"shape {values.shape}"
+            )
+        actions = np.ascontiguousarray(proposed, dtype=np.int64)
         count, n_actions = self.allowed.shape
-        if np.isnan(candidate_values).any():
-            raise InvalidInputError("candidate_values", "finite values", "NaN")
-        values = np.full((count, n_actions), -np.inf)
-        values[self.candidate_rows, self.candidate_actions] = candidate_values
-        chosen = np.argmax(values, axis=1).astype(np.int64)
-        has_candidate = np.isfinite(values).any(axis=1)
-        refusing = np.logical_not(self.allowed.all(axis=1))
-        # A refusing state whose safe actions came without next states (a malformed answer): the
-        # lowest-numbered safe action, as the rule does without values.
-        first_allowed = np.argmax(self.allowed, axis=1).astype(np.int64)
-        return np.where(has_candidate, chosen, np.where(refusing, first_allowed, -1))
+        if actions.shape != (count,):
+            raise InvalidInputError("proposed", f"{count} actions", f"shape {actions.shape}")
+        fallback = np.empty(count, dtype=np.int64)
+        executed = np.empty(count, dtype=np.int64)
+        intervened = np.empty(count, dtype=np.bool_)
+        # Compiled: called at every vector step between two network forwards, where a dozen
+        # small numpy calls cost several times what they cost in a hot loop.
+        status = _decide_kernel(
+            self.allowed,
+            self.candidate_rows,
+            self.candidate_actions,
+            values,
+            actions,
+            fallback,
+            executed,
+            intervened,
+        )
+        if status == _BAD_VALUE:
+            raise InvalidInputError("candidate_values", "finite values", "NaN or infinity")
+        if status == _BAD_ACTION:
+            raise InvalidInputError("proposed", f"actions in [0, {n_actions - 1}]", actions.tolist())
+        return Decision(executed, fallback, intervened, self.no_safe & ~intervened)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The shield's decision on N proposed actions.
+
+    Attributes:
+        executed: (N,) the action executed: the proposal where allowed, else the fallback.
+        fallback: (N,) each state's fallback (-1 where nothing is refused).
+        intervened: (N,) whether the proposal was replaced.
+        no_safe: (N,) states without a safe action, where the proposal was executed unchecked.
+    """
+
+    executed: NDArray[np.int64]
+    fallback: NDArray[np.int64]
+    intervened: NDArray[np.bool_]
+    no_safe: NDArray[np.bool_]
+
+
+_BAD_VALUE, _BAD_ACTION = 1, 2
+
+
+@numba.njit(cache=True)
+def _decide_kernel(
+    allowed: NDArray[np.bool_],
+    rows: NDArray[np.intp],
+    actions: NDArray[np.intp],
+    values: NDArray[np.float64],
+    proposed: NDArray[np.int64],
+    fallback: NDArray[np.int64],
+    executed: NDArray[np.int64],
+    intervened: NDArray[np.bool_],
+) -> int:
+    """Fills ``fallback``, ``executed`` and ``intervened`` (see :meth:`ShieldAnswer.decide`);
+    returns 0, or why not: a value that is not finite, a proposal outside the actions."""
+    count, n_actions = allowed.shape
+    for i in range(count):
+        if proposed[i] < 0 or proposed[i] >= n_actions:
+            return _BAD_ACTION
+    best = np.empty(count)
+    found = np.zeros(count, dtype=np.bool_)
+    for i in range(count):
+        fallback[i] = -1
+        for a in range(n_actions):
+            if not allowed[i, a]:  # refusing: until a candidate is valued, its lowest safe action
+                for b in range(n_actions):
+                    if allowed[i, b]:
+                        fallback[i] = b
+                        break
+                break
+    for j in range(len(rows)):
+        value = values[j]
+        if not np.isfinite(value):
+            return _BAD_VALUE
+        row, action = rows[j], actions[j]
+        if not found[row] or value > best[row] or (value == best[row] and action < fallback[row]):
+            best[row], fallback[row], found[row] = value, action, True
+    for i in range(count):
+        refused = not allowed[i, proposed[i]]
+        intervened[i] = refused
+        executed[i] = fallback[i] if refused else proposed[i]
+    return 0
+
+
+@numba.njit(cache=True)
+def _gather_kernel(
+    ids: NDArray[np.int64],
+    allowed_rows: NDArray[np.bool_],
+    no_safe_rows: NDArray[np.bool_],
+    candidate_rows: NDArray[np.bool_],
+    next_boards: NDArray[np.uint8],
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.intp], NDArray[np.intp], NDArray[np.uint8]]:
+    """A :class:`ShieldAnswer`'s arrays for graph nodes ``ids`` from the laid-out node rows."""
+    count, n_actions = len(ids), allowed_rows.shape[1]
+    allowed = np.empty((count, n_actions), dtype=np.bool_)
+    no_safe = np.empty(count, dtype=np.bool_)
+    total = 0
+    for i in range(count):
+        node = ids[i]
+        no_safe[i] = no_safe_rows[node]
+        for a in range(n_actions):
+            allowed[i, a] = allowed_rows[node, a]
+            total += candidate_rows[node, a]
+    rows = np.empty(total, dtype=np.intp)
+    actions = np.empty(total, dtype=np.intp)
+    boards = np.empty((total, next_boards.shape[2], next_boards.shape[3]), dtype=np.uint8)
+    k = 0
+    for i in range(count):
+        node = ids[i]
+        for a in range(n_actions):
+            if candidate_rows[node, a]:
+                rows[k], actions[k] = i, a
+                boards[k] = next_boards[node, a]
+                k += 1
+    return allowed, no_safe, rows, actions, boards
+
+
+@dataclass(frozen=True)
+class PendingAnswer:
+    """A shield's answer on its way (see :meth:`VectorShield.submit`).
+
+    Attributes:
+        result: waits for the answer and returns it.
+        predicted_candidates: (k, H, W) the candidate boards the answer is expected to hold, from
+            the answers on the same states before, so that the learner values them in the same
+            forward pass as its policy while the query travels; None when some state is new. A
+            prediction only decides what is valued early: the learner checks it against the
+            answer, and the answer alone decides what is safe.
+    """
+
+    result: Callable[[], ShieldAnswer]
+    predicted_candidates: NDArray[np.uint8] | None = None
+
+    @classmethod
+    def ready(cls, answer: ShieldAnswer) -> PendingAnswer:
+        return cls(lambda: answer)
 
 
 class VectorShield(Protocol):
     """Answers for every copy of a vector environment at once."""
 
-    def ask(self, boards: NDArray[np.uint8]) -> ShieldAnswer: ...
+    def ask(self, boards: NDArray[np.uint8]) -> ShieldAnswer:
+        """The answer on ``boards`` (N, H, W)."""
+        ...
+
+    def submit(self, boards: NDArray[np.uint8]) -> PendingAnswer:
+        """The same question, asked now and waited for later."""
+        ...
+
+
+class CandidateMemo:
+    """Each state's candidate boards (the next states of its safe actions where it refuses
+    some), as the last answer on that state gave them: what :class:`ServiceShield` predicts a
+    coming answer's candidates from. Bounded: the oldest states go first.
+
+    Args:
+        capacity: states remembered.
+    """
+
+    def __init__(self, capacity: int = 65_536) -> None:
+        self.capacity = capacity
+        self._candidates: dict[bytes, NDArray[np.uint8]] = {}
+
+    def predict(self, boards: NDArray[np.uint8]) -> NDArray[np.uint8] | None:
+        """The candidate boards of an answer on ``boards``, in its order; None if a state is new."""
+        data, cells = (
+            np.ascontiguousarray(boards, dtype=np.uint8).tobytes(),
+            boards[0].size if len(boards) else 1,
+        )
+        known = self._candidates
+        parts = []
+        for at in range(0, len(data), cells):
+            part = known.get(data[at : at + cells])
+            if part is None:
+                return None
+            parts.append(part)
+        return np.concatenate(parts) if parts else np.zeros((0, *boards.shape[1:]), dtype=np.uint8)
+
+    def learn(self, boards: NDArray[np.uint8], answer: ShieldAnswer) -> None:
+        """Remember each state's candidates from ``answer`` (an answer on ``boards``)."""
+        ends = np.searchsorted(answer.candidate_rows, np.arange(1, len(boards) + 1))
+        start = 0
+        known = self._candidates
+        for board, end in zip(np.ascontiguousarray(boards, dtype=np.uint8), ends.tolist(), strict=True):
+            key = board.tobytes()
+            known.pop(key, None)  # re-inserted last: the newest
+            known[key] = answer.candidate_boards[start:end]
+            start = end
+        while len(known) > self.capacity:
+            del known[next(iter(known))]
 
 
 class OracleShield:
-    """The in-process shield: masks from the oracle's verdict table, next states from its graph."""
+    """The in-process shield: masks from the oracle's verdict table, next states from its graph.
+
+    For a graph with dense rows (a small one, see :class:`~forethought.graph.dense_rows.DenseRows`)
+    every node's answer is laid out once, so a batch of boards in the graph is answered by dict
+    lookups and one compiled gather; any other batch goes through :meth:`Oracle.verdict_arrays`. Both
+    give the same answer (a test holds them equal).
+    """
 
     def __init__(self, oracle: Oracle) -> None:
         self.oracle = oracle
+        self._dense = oracle.dense
+        if self._dense is not None:
+            safe = oracle.table.safe
+            no_safe = np.logical_not(safe.any(axis=1))
+            allowed = safe.copy()
+            allowed[no_safe] = True
+            refusing = np.logical_not(allowed.all(axis=1))
+            self._allowed, self._no_safe = allowed, no_safe  # (N, A), (N,)
+            self._candidates = allowed & refusing[:, None] & self._dense.has_next  # (N, A)
 
     def ask(self, boards: NDArray[np.uint8]) -> ShieldAnswer:
+        dense = self._dense
+        if dense is not None:
+            # A uint8 batch of the world's shape is looked up as is: a board the graph holds is a
+            # valid board, and any other batch goes the checked way below.
+            shaped = isinstance(boards, np.ndarray) and boards.dtype == np.uint8 and boards.ndim == 3
+            checked = boards if shaped else self.oracle.check_boards(boards)
+            ids = dense.find_many(checked)
+            if len(ids) and ids.min() >= 0:
+                self.oracle.stats["graph_hits"] += len(ids)
+                return ShieldAnswer(
+                    *_gather_kernel(ids, self._allowed, self._no_safe, self._candidates, dense.next_boards)
+                )
         batch = self.oracle.verdict_arrays(boards)
         return ShieldAnswer.build(batch.safe_masks, batch.next_boards, batch.has_next)
+
+    def submit(self, boards: NDArray[np.uint8]) -> PendingAnswer:
+        """Answered at once (in process there is nothing to overlap)."""
+        return PendingAnswer.ready(self.ask(boards))
 
 
 class ServiceShield:
     """The shield through the service: one binary batched query per vector step (masks and next
     states, ``Client.safe_masks(..., with_next=True)``).
+
+    :meth:`submit` sends the query and returns at once, with the candidates it expects (from
+    the answers on the same states before, :class:`CandidateMemo`), so that the learner runs its
+    forward pass while the query travels; the answer is checked against the prediction.
 
     Args:
         client: a ``forethought_client.Client`` (HTTP or zenoh). Its errors propagate: a learner
@@ -115,12 +350,25 @@ class ServiceShield:
         self.client = client
         self.scenario = scenario
         self.queries = 0
+        self.memo = CandidateMemo()
 
     def ask(self, boards: NDArray[np.uint8]) -> ShieldAnswer:
-        answer = self.client.safe_masks(self.scenario, boards, with_next=True)
-        self.queries += 1
-        if answer.next_boards is None or answer.has_next is None:
-            from forethought_client.errors import ProtocolError
+        return self.submit(boards).result()
 
-            raise ProtocolError("a mask batch without the next states it was asked for")
-        return ShieldAnswer.build(answer.safe_masks, answer.next_boards, answer.has_next)
+    def submit(self, boards: NDArray[np.uint8]) -> PendingAnswer:
+        predicted = self.memo.predict(boards)
+        waiting = self.client.submit_safe_masks(self.scenario, boards, with_next=True)
+        self.queries += 1
+
+        def result() -> ShieldAnswer:
+            answer = waiting()
+            if answer.next_boards is None or answer.has_next is None:
+                from forethought_client.errors import ProtocolError
+
+                raise ProtocolError("a mask batch without the next states it was asked for")
+            built = ShieldAnswer.build(answer.safe_masks, answer.next_boards, answer.has_next)
+            if predicted is None or not np.array_equal(predicted, built.candidate_boards):
+                self.memo.learn(boards, built)
+            return built
+
+        return PendingAnswer(result, predicted)

@@ -217,6 +217,9 @@ def _prepare_masks(runtime: ScenarioRuntime, body: bytes, media_type: str | None
     if kind == "binary-next":
         raw = _decode_binary(body, max_batch)
         _check_batch_size(len(raw), max_batch)
+        joined = runtime.masks_next_cached(raw)  # every board a graph state: rows joined
+        if joined is not None:
+            return Prepared(joined, lambda: joined)
         boards = runtime.check_boards(raw)
         if np.all(runtime.nodes_of(boards) >= 0):
             done = _next_reply(runtime, boards, in_graph=True)

@@ -27,12 +27,14 @@ from forethought.oracle import BatchVerdicts, Oracle, StateVerdict
 from forethought.service.cache import LRU
 from forethought_client.wire import (
     JSON_MEDIA_TYPE,
+    NEXT_MASKS_MEDIA_TYPE,
     SOURCES,
     ActionVerdict,
     GraphSummary,
     IsSafeResponse,
     SafeActionsResponse,
     ScenarioSpec,
+    join_masks_next,
 )
 
 SOURCE_CODE = {name: code for code, name in enumerate(SOURCES)}
@@ -125,7 +127,8 @@ class ScenarioRuntime:
         self.height, self.width = description.board_shape
         self.n_cells = description.n_cell_values
         self.n_actions = description.n_actions
-        self._index = oracle.graph.index
+        # A small graph's dict index (dense rows) beats the packed hash index per board.
+        self._find = oracle.dense.find if oracle.dense is not None else oracle.graph.index.get
         self._safe = oracle.table.safe.astype(np.int8)  # (N, A)
         self._safe_counts = oracle.table.safe.sum(axis=1).astype(np.int64)  # (N,)
         self._reasons = [r.name.lower() for r in _reason_names()]
@@ -135,6 +138,10 @@ class ScenarioRuntime:
         self._expand_lock = threading.Lock()
         self.summary = graph_summary(graph_key, oracle.graph)
         self._name_json = json.dumps(self.name).encode()
+        # Each node's masks-next row, encoded on first use (small graphs only, see next_rows_cached).
+        self._next_rows: list[tuple[bytes, bytes, bytes] | None] | None = (
+            [None] * oracle.graph.n_nodes if oracle.dense is not None else None
+        )
 
     # -- lookup -----------------------------------------------------------------------------------
     def node_of(self, board: list[list[int]]) -> int | None:
@@ -149,7 +156,7 @@ class ScenarioRuntime:
             key = bytes(chain.from_iterable(board))
         except (TypeError, ValueError):  # not ints in [0, 255]: the slow path says which field
             return None
-        return self._index.get(key)
+        return self._find(key)
 
     def warm(self, limit: int) -> int:
         """Encode the safe-actions answers of the first ``limit`` nodes; returns how many."""
@@ -187,7 +194,7 @@ class ScenarioRuntime:
 
     def _expand(self, board: Any, witness: bool) -> StateVerdict:
         checked = self.oracle.check_board(board)  # typed errors before taking the lock
-        node = self.oracle.graph.find(checked)
+        node = self.oracle.node_id(checked)
         if node is not None:
             return self.oracle.safe_actions(checked, witness=witness)
         with self._expand_lock:  # the oracle's on-demand expansion mutates its caches
@@ -247,7 +254,7 @@ class ScenarioRuntime:
 
     def nodes_of(self, boards: NDArray[np.uint8]) -> NDArray[np.int64]:
         """(B,) node ids of checked boards, -1 where the graph does not hold the board."""
-        return self.oracle.graph.find_many(boards)  # one vectorized pass over the hash index
+        return self.oracle.node_ids(boards)
 
     def masks_cached(self, boards: NDArray[np.uint8]) -> MaskBatch:
         """Masks of checked boards from the graph; rows outside it are left ``pending``."""
@@ -265,6 +272,45 @@ class ScenarioRuntime:
             batch.masks[row] = verdict.safe_mask
             batch.sources[row] = SOURCE_CODE[verdict.source]
         return MaskBatch(batch.masks, batch.sources, batch.pending[:0])
+
+    def masks_next_cached(self, boards: NDArray[np.uint8]) -> Answer | None:
+        """The masks-next answer of a batch whose boards are all graph states, joined from each
+        node's encoded row (the same bytes as encoding the stacked arrays); None when some board
+        is not in the graph, or the graph is too large to keep rows for (the array path answers)."""
+        rows = self._next_rows
+        if rows is None or boards.ndim != 3 or boards.shape[1:] != (self.height, self.width):
+            return None
+        find, cells = self._find, self.height * self.width
+        data = np.ascontiguousarray(boards, dtype=np.uint8).tobytes()
+        nodes = []
+        for start in range(0, len(data), cells):
+            node = find(data[start : start + cells])
+            if node is None:
+                return None
+            nodes.append(node)
+        encoded = [rows[node] or self._next_row(node) for node in nodes]
+        masks, flags, next_boards = zip(*encoded, strict=True) if encoded else ((), (), ())
+        shape = (self.n_actions, self.height, self.width)
+        payload = join_masks_next(shape, list(masks), bytes(len(nodes)), list(flags), list(next_boards))
+        n_safe = int(self._safe_counts[nodes].sum())
+        return Answer(
+            payload,
+            NEXT_MASKS_MEDIA_TYPE,
+            {"graph": len(nodes)},
+            n_safe,
+            len(nodes) * self.n_actions - n_safe,
+        )
+
+    def _next_row(self, node: int) -> tuple[bytes, bytes, bytes]:
+        dense = self.oracle.dense
+        assert dense is not None and self._next_rows is not None
+        row = (
+            self._safe[node].tobytes(),
+            dense.has_next[node].astype(np.uint8).tobytes(),
+            dense.next_boards[node].tobytes(),
+        )
+        self._next_rows[node] = row
+        return row
 
     def verdict_arrays(self, boards: NDArray[np.uint8], in_graph: bool) -> BatchVerdicts:
         """Masks and next states of checked boards; ``in_graph``: the caller found every board in
