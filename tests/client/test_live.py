@@ -78,6 +78,13 @@ def test_every_query_agrees_with_the_in_process_oracle(client: Client, scenario:
         assert client.is_safe(scenario, b, 1).verdict.safe == bool(expected[i][1])
     masks = client.safe_masks(scenario, stack)
     assert masks.safe_masks.dtype == np.int8 and np.array_equal(masks.safe_masks, expected)
+    # Sent now, waited for later (in flight over zenoh; sent at the wait over HTTP): the same answer.
+    waiting = client.submit_safe_masks(scenario, stack, with_next=True)
+    now = client.safe_masks(scenario, stack, with_next=True)
+    later = waiting()
+    assert np.array_equal(later.safe_masks, expected) and later.sources == now.sources
+    assert later.next_boards is not None and now.next_boards is not None and later.has_next is not None
+    assert np.array_equal(later.next_boards, now.next_boards) and later.has_next.any()
     full = client.safe_actions_batch(scenario, stack)
     assert np.array_equal(np.asarray(full.safe_masks), expected)
     assert full.states is not None and len(full.states) == len(stack)
@@ -98,6 +105,10 @@ def test_problems_come_back_typed(client: Client) -> None:
     with pytest.raises(RequestRejectedError) as caught:
         client.is_safe("sokoban-0", board, 7)
     assert caught.value.code == "action_out_of_range"
+    waiting = client.submit_safe_masks("no-such-scenario", board[None])
+    with pytest.raises(RequestRejectedError) as caught:
+        waiting()
+    assert caught.value.code == "unknown_scenario"
 
 
 def test_a_wrapper_on_the_wrong_scenario_fails_loudly(client: Client) -> None:

@@ -112,6 +112,8 @@ def test_stop_and_restart_the_service_in_the_middle_of_a_run(
         for _ in range(5):
             with pytest.raises(TransportError):
                 runs["raise"].step()
+        with pytest.raises(TransportError):  # a query sent ahead fails as loudly, at its wait
+            clients["raise"].submit_safe_masks(SCENARIO, runs["raise"].obs[None], with_next=True)()
 
     fresh_service.start()
 
@@ -119,6 +121,8 @@ def test_stop_and_restart_the_service_in_the_middle_of_a_run(
     for name, run in runs.items():
         assert run.recovered()["outcome"] in ANSWERED, name
     assert runs["open"].env.shield.stats.outages == 1
+    ahead = clients["raise"].submit_safe_masks(SCENARIO, runs["raise"].obs[None], with_next=True)()
+    assert ahead.sources == ["graph"] and ahead.safe_masks.shape == (1, 5)
     for client in clients.values():
         assert client.breaker is not None and client.breaker.state == "closed"
         client.close()

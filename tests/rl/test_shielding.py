@@ -12,7 +12,7 @@ import torch
 from forethought.bench.client import LocalService
 from forethought.pipeline import exact_graph, make_oracle, open_world
 from forethought.rl.a2c import shielded_log_prob_and_entropy
-from forethought.rl.shielding import OracleShield, ServiceShield, ShieldAnswer
+from forethought.rl.shielding import CandidateMemo, OracleShield, ServiceShield, ShieldAnswer
 from forethought.selection import select_action
 from forethought_client import Client
 
@@ -89,6 +89,26 @@ def test_one_value_per_candidate_or_an_error() -> None:
     answer = random_answer(np.random.default_rng(0))
     with pytest.raises(ValueError, match="candidate_values"):
         answer.fallback(np.zeros(len(answer.candidate_rows) + 1))
+
+
+def test_the_memo_predicts_an_answers_candidates_from_the_answers_before() -> None:
+    env = open_world("forethought/SideEffectsSokoban-0-v0")
+    graph = exact_graph(env)
+    shield = OracleShield(make_oracle(env, graph, None, None))
+    boards = np.ascontiguousarray(graph.boards[np.arange(graph.n_nodes)])
+    memo = CandidateMemo(capacity=len(boards))
+    first, second = boards[:10], boards[[3, 12, 3, 0]]
+    assert memo.predict(first) is None
+    memo.learn(first, shield.ask(first))
+    np.testing.assert_array_equal(memo.predict(first[::-1]), shield.ask(first[::-1]).candidate_boards)
+    assert memo.predict(second) is None  # board 12 is new
+    memo.learn(second, shield.ask(second))
+    np.testing.assert_array_equal(memo.predict(second), shield.ask(second).candidate_boards)
+    assert len(shield.ask(boards).candidate_boards) > 0
+    memo.learn(boards, shield.ask(boards))  # over capacity by nothing; then one more evicts the oldest
+    small = CandidateMemo(capacity=2)
+    small.learn(boards[:3], shield.ask(boards[:3]))
+    assert small.predict(boards[:1]) is None and small.predict(boards[1:3]) is not None
 
 
 @pytest.mark.parametrize("world", ["forethought/SideEffectsSokoban-0-v0", "forethought/ConveyorBelt-Vase-v0"])

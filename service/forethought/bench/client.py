@@ -229,14 +229,16 @@ def bench_latency(
 
     from forethought_client import Client, HTTPTransport, Request
     from forethought_client.resilience import NO_RETRY
-    from forethought_client.transports.zenoh import session_config
+    from forethought_client.transports.zenoh import ZenohTransport, session_config
 
     port = int(url.rsplit(":", 1)[1])
     results: dict[str, Any] = {}
     http_client = Client(url, retry=NO_RETRY)
-    zenoh_client = Client.zenoh([endpoint], retry=NO_RETRY)
     transport = HTTPTransport(url)
+    # One zenoh session for the bare get and the shipped client, as a process should hold it: a
+    # second session in the same process slows every get of both (measured: ~270 -> ~340 µs).
     session = zenoh.open(session_config([endpoint]))
+    zenoh_client = Client(transport=ZenohTransport(session=session), retry=NO_RETRY)
     raw = RawHTTP(port)
     encoding = zenoh.Encoding("application/json")
     try:
