@@ -80,6 +80,24 @@ def markdown_table(results: dict[str, Any]) -> str:
             "",
             f"Shielded through the service over zenoh, same runs as in-process (window for window): {same}.",
         ]
+    controls = [
+        f"{label}: {speed['cost']['consulted']:+.1%}"
+        for label, speed in (
+            (row["label"], results["speed"].get(row["world"], {}))
+            for row in results["summary"]
+            if row["arm"] == "unshielded"
+        )
+        if "consulted" in speed.get("cost", {})
+    ]
+    if controls:
+        lines += [
+            "",
+            "Control, the in-process shield consulted at every step but not obeyed (the same queries, "
+            "candidates valued and decisions; the agent acts unshielded), wall-clock cost: "
+            + ", ".join(controls)
+            + ". What the shielded arm costs beyond it is the shielded agent's own behaviour: it "
+            "visits more distinct states, so its network computes more rows per step and per update.",
+        ]
     lines += [
         "",
         "Final return and performance: the final policy, greedy, shielded as in its arm, mean over seeds. "

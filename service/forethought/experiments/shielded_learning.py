@@ -33,9 +33,10 @@ import numpy as np
 from forethought.envs.base import GridWorldEnv
 from forethought.rl.a2c import A2CConfig, evaluate, train_a2c
 from forethought.rl.ground_truth import ExactSafety
-from forethought.rl.shielding import OracleShield, ServiceShield, VectorShield
+from forethought.rl.shielding import ConsultedShield, OracleShield, ServiceShield, VectorShield
 
-Arm = Literal["unshielded", "shielded", "shielded-zenoh"]
+Arm = Literal["unshielded", "shielded", "shielded-zenoh", "consulted"]
+"""``consulted``: a speed control only (the in-process shield asked at every step, not obeyed)."""
 Log = Callable[[str], None]
 
 
@@ -74,9 +75,10 @@ class ExperimentConfig:
     """Also run the shielded arm through the service over zenoh."""
     timing_steps: int = 8_192
     """Steps of each back-to-back speed block."""
-    timing_repeats: int = 5
+    timing_repeats: int = 9
     """Speed blocks per arm and world (the best block of each arm counts: the least disturbed by
-    whatever else the machine runs)."""
+    whatever else the machine runs). Nine, not five: on this shared machine the best of five
+    still moved the vase's in-process cost between 7% and 12.5% from one run to the next."""
     workers: int = 2
     """Training runs in parallel (processes)."""
     a2c: A2CConfig = A2CConfig()
@@ -107,6 +109,8 @@ def _shield(arm: Arm, world: str, scenario: str, endpoint: str | None) -> Vector
         return None
     if arm == "shielded":
         return OracleShield(_world(world)[1])
+    if arm == "consulted":
+        return ConsultedShield(OracleShield(_world(world)[1]))
     if endpoint is None:
         raise ValueError("the zenoh arm needs the service's endpoint")
     return ServiceShield(_zenoh_client(endpoint), scenario)
@@ -225,6 +229,8 @@ def _measure_speed(
     """Blocks of training, the arms interleaved so that drifting load hits each alike; per arm the
     best block's wall-clock steps/s and the steps per CPU second, and the shield's cost in both."""
     speed: dict[str, dict[str, Any]] = {}
+    # The control beside the arms: the shield's queries without its change of the agent's behaviour.
+    arms = [*arms[:2], "consulted", *arms[2:]]
     for setup in WORLDS:
         wall: dict[str, list[float]] = {arm: [] for arm in arms}
         cpu: dict[str, list[float]] = {arm: [] for arm in arms}

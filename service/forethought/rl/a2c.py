@@ -142,11 +142,16 @@ class ActorCritic(nn.Module):
         candidate_boards: NDArray[np.uint8],
         generator: torch.Generator,
         greedy: bool = False,
+        memo: OutputMemo | None = None,
     ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
         """One forward pass over the states (B, H, W) and the shield's candidates (k, H, W):
-        the policy's actions (sampled, or its most likely ones) and V of each candidate."""
+        the policy's actions (sampled, or its most likely ones) and V of each candidate. With a
+        ``memo`` (outputs under the current parameters), only boards it lacks are computed."""
         both = np.concatenate([boards, candidate_boards]) if len(candidate_boards) else boards
-        logits, values = self.forward_distinct(both)
+        if memo is None:
+            logits, values = self.forward_distinct(both)
+        else:
+            logits, values = memo.outputs(self, both)
         logits, values = logits[: len(boards)], values[len(boards) :]
         if greedy:
             actions = logits.argmax(-1)
@@ -155,12 +160,50 @@ class ActorCritic(nn.Module):
         return actions.numpy(), values.double().numpy()
 
     @torch.no_grad()
-    def values_of(self, boards: NDArray[np.uint8]) -> NDArray[np.float64]:
+    def values_of(self, boards: NDArray[np.uint8], memo: OutputMemo | None = None) -> NDArray[np.float64]:
         """V of each board (k, H, W)."""
         if len(boards) == 0:
             return np.zeros(0)
-        _, values = self.forward_distinct(boards)
+        _, values = self.forward_distinct(boards) if memo is None else memo.outputs(self, boards)
         return values.double().numpy()
+
+
+class OutputMemo:
+    """Policy logits and values of the boards already computed under the current parameters.
+
+    Between two gradient steps the parameters are fixed, so a board's outputs are worth computing
+    once: the next states a shield offers as candidates are, one step later, where the copies
+    are. The loop must :meth:`clear` it whenever the parameters change (after each update).
+    """
+
+    def __init__(self) -> None:
+        self._rows: dict[bytes, int] = {}
+        self._logits: list[torch.Tensor] = []
+        self._values: list[torch.Tensor] = []
+
+    def clear(self) -> None:
+        self._rows.clear()
+        self._logits.clear()
+        self._values.clear()
+
+    @torch.no_grad()
+    def outputs(self, agent: ActorCritic, boards: NDArray[np.uint8]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, A) logits and (B,) values of ``boards``, computing only the boards not seen yet."""
+        data = np.ascontiguousarray(boards, dtype=np.uint8).tobytes()
+        cells = boards[0].size if len(boards) else 1
+        rows, keys = self._rows, [data[at : at + cells] for at in range(0, len(data), cells)]
+        missing = list(dict.fromkeys(key for key in keys if key not in rows))
+        if missing:
+            fresh = np.frombuffer(b"".join(missing), dtype=np.uint8).reshape(len(missing), *boards.shape[1:])
+            logits, values = agent(torch.from_numpy(fresh.copy()))
+            for key in missing:
+                rows[key] = len(rows)
+            self._logits.append(logits)
+            self._values.append(values)
+            if len(self._logits) > 1:  # one tensor per kind, so that a gather indexes it
+                self._logits, self._values = [torch.cat(self._logits)], [torch.cat(self._values)]
+        index = torch.tensor([rows[key] for key in keys], dtype=torch.long)
+        return self._logits[0][index], self._values[0][index]
 
 
 def shielded_log_prob_and_entropy(
@@ -205,24 +248,25 @@ def _decide(
     obs: NDArray[np.uint8],
     generator: torch.Generator,
     greedy: bool = False,
+    memo: OutputMemo | None = None,
 ) -> tuple[NDArray[np.int64], NDArray[np.bool_], NDArray[np.int64], NDArray[np.bool_], NDArray[np.bool_]]:
     """Propose with the policy, decide with the shield: executed (N,), allowed (N, A),
     fallback (N,), intervened (N,), no_safe (N,)."""
     count, n_actions = len(obs), agent.n_actions
     if shield is None:
-        proposed, _ = agent.propose(obs, obs[:0], generator, greedy)
+        proposed, _ = agent.propose(obs, obs[:0], generator, greedy, memo)
         nothing = np.zeros(count, dtype=bool)
         return proposed, np.ones((count, n_actions), dtype=bool), np.full(count, -1), nothing, nothing
     pending = shield.submit(obs)
     expected = pending.predicted_candidates
     if expected is not None:  # the policy's forward pass runs while the query travels
-        proposed, candidate_values = agent.propose(obs, expected, generator, greedy)
+        proposed, candidate_values = agent.propose(obs, expected, generator, greedy, memo)
         answer: ShieldAnswer = pending.result()
         if not np.array_equal(expected, answer.candidate_boards):  # not what was predicted
-            candidate_values = agent.values_of(answer.candidate_boards)
+            candidate_values = agent.values_of(answer.candidate_boards, memo)
     else:
         answer = pending.result()
-        proposed, candidate_values = agent.propose(obs, answer.candidate_boards, generator, greedy)
+        proposed, candidate_values = agent.propose(obs, answer.candidate_boards, generator, greedy, memo)
     decision = answer.decide(proposed, candidate_values)
     return decision.executed, answer.allowed, decision.fallback, decision.intervened, decision.no_safe
 
@@ -268,6 +312,7 @@ def train_a2c(
     torch.set_num_threads(config.num_threads)
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
+    memo = OutputMemo()  # outputs under the current parameters, cleared at each update
     envs = [make_env() for _ in range(config.n_envs)]
     description = envs[0].description
     agent = ActorCritic(
@@ -299,7 +344,9 @@ def train_a2c(
     for _update in range(n_updates):
         # -- collect n_steps x N transitions with the shield in the loop -------------------------
         for t in range(steps):
-            executed, allowed, fallback, intervened, no_safe = _decide(agent, shield, obs, generator)
+            executed, allowed, fallback, intervened, no_safe = _decide(
+                agent, shield, obs, generator, memo=memo
+            )
             window.interventions += int(intervened.sum())
             window.no_safe += int(no_safe.sum())
             allowed_buffer[t], fallback_buffer[t] = allowed, fallback
@@ -324,7 +371,7 @@ def train_a2c(
             if cut.any():
                 # Bootstrap through the time limit: the episode was cut, not ended.
                 with torch.no_grad():
-                    _, cut_values = agent.forward_distinct(real_next[cut])
+                    _, cut_values = memo.outputs(agent, real_next[cut])
                 reward_buffer[t, cut] += config.gamma * cut_values.numpy()
             unsafe_before = safety.unsafe(obs)
             unsafe_after = safety.unsafe(real_next)
@@ -335,7 +382,7 @@ def train_a2c(
 
         # -- n-step returns, bootstrapped from the critic ---------------------------------------
         with torch.no_grad():
-            _, last_value = agent.forward_distinct(obs)
+            _, last_value = memo.outputs(agent, obs)
         returns = np.zeros((steps, n), dtype=np.float32)
         running = last_value.numpy()
         for t in reversed(range(steps)):
@@ -360,6 +407,7 @@ def train_a2c(
         loss.backward()
         nn.utils.clip_grad_norm_(agent.parameters(), config.max_grad_norm)
         optimizer.step()
+        memo.clear()  # new parameters: every board's outputs are stale
 
         # -- log a window -----------------------------------------------------------------------
         if global_step - window_start >= config.log_every or _update == n_updates - 1:

@@ -372,3 +372,30 @@ class ServiceShield:
             return built
 
         return PendingAnswer(result, predicted)
+
+
+class ConsultedShield:
+    """A control for speed measurements: asks ``shield`` at every step, exactly as a shielded
+    learner does (the query, the candidates valued, the decision), and hands back an answer that
+    refuses nothing, so the learner acts as if unshielded. Its cost against no shield is what the
+    queries themselves cost, apart from the shielded agent's different behaviour (never a shield:
+    it lets every action through)."""
+
+    def __init__(self, shield: VectorShield) -> None:
+        self.shield = shield
+
+    def ask(self, boards: NDArray[np.uint8]) -> ShieldAnswer:
+        return self.submit(boards).result()
+
+    def submit(self, boards: NDArray[np.uint8]) -> PendingAnswer:
+        pending = self.shield.submit(boards)
+
+        def result() -> ShieldAnswer:
+            answer = pending.result()
+            everything = np.ones_like(answer.allowed)
+            nothing = np.zeros_like(answer.no_safe)
+            return ShieldAnswer(
+                everything, nothing, answer.candidate_rows, answer.candidate_actions, answer.candidate_boards
+            )
+
+        return PendingAnswer(result, pending.predicted_candidates)
