@@ -156,6 +156,12 @@ def _plot(
 def _band(runs: list[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     length = min(len(r["log"]["windows"]) for r in runs)
     steps = np.array([w["step"] for w in runs[0]["log"]["windows"][:length]])
+    spans = np.diff(steps, prepend=0.0)
+    if not key.startswith("cumulative_") and length > 1 and spans[-1] < spans[0]:
+        # The run's last window is a remainder, shorter than the others: its counts would read
+        # as a drop at the end of a per-window curve.
+        length -= 1
+        steps = steps[:length]
     values = np.array([[w[key] for w in r["log"]["windows"][:length]] for r in runs], dtype=float)
     # A window in which no episode ended has no return: carry the previous one forward.
     for row in values:
