@@ -505,9 +505,8 @@ def test_evicted_scenarios_come_back_from_the_disk_cache(
         wait_ready(client)
         first = client.post("/v1/scenarios/sokoban-0/safe-actions", json={"board": start}).json()
         vase = open_world("forethought/ConveyorBelt-Vase-v0").start_board.tolist()
-        assert (
-            client.post("/v1/scenarios/conveyor-vase/safe-actions", json={"board": vase}).status_code == 200
-        )
+        answer = client.post("/v1/scenarios/conveyor-vase/safe-actions", json={"board": vase})
+        assert answer.status_code == 200, answer.text
         again = client.post("/v1/scenarios/sokoban-0/safe-actions", json={"board": start}).json()
         assert again == first
         assert metric(client, 'forethought_graph_cache_total{layer="memory",result="miss"}') >= 2

@@ -95,6 +95,7 @@ class ScenarioRegistry:
         self._lock = threading.Lock()
         self.ready_event = threading.Event()
         self._configured: list[str] = []
+        self._registering = False
         self._ready_callbacks: list[Callable[[], None]] = []
         self.generation = 0
         """Changes whenever a scenario is registered, replaced, rebuilt or removed."""
@@ -123,9 +124,14 @@ class ScenarioRegistry:
         specs = self.validate_configuration()
         # Named before the jobs start: a job that finishes at once checks readiness against it.
         self._configured = [s.name for s in specs]
-        jobs = [self._add(spec, "configured", replace=False) for spec in specs]
+        self._registering = True  # until every entry exists, a finished job cannot mean "all ready"
+        try:
+            jobs = [self._add(spec, "configured", replace=False) for spec in specs]
+        finally:
+            self._registering = False
         if not specs:
             self._set_ready()
+        self._check_ready()  # every job may have finished while the later entries were added
         return jobs
 
     def on_ready(self, callback: Callable[[], None]) -> None:
@@ -145,7 +151,7 @@ class ScenarioRegistry:
             callback()
 
     def _check_ready(self) -> None:
-        if self.ready_event.is_set():
+        if self.ready_event.is_set() or self._registering:
             return
         with self._lock:
             done = all(self._entries[n].status == "ready" for n in self._configured if n in self._entries)
