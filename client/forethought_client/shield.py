@@ -243,6 +243,10 @@ class Shield:
         self.on_failure = on_failure
         self.stats = ShieldStats()
         self._failing = False
+        self.plan: list[int] | None = None
+        """A simulator scenario's plan: the witness of the last action chosen on a state, sent
+        with the next state's query so that the search tries its tail first and "some
+        continuation stays on" holds from step to step (None: no plan; see :meth:`new_episode`)."""
 
     def __repr__(self) -> str:
         return f"Shield({self.client!r}, {self.scenario!r}, on_failure={self.on_failure})"
@@ -262,7 +266,8 @@ class Shield:
         self.stats.queries += 1
         try:
             if isinstance(checked, CarRacingState):  # a simulator scenario: the state, not a board
-                answer = self.client.safe_actions_state(self.scenario, checked)
+                # With witnesses, so that the chosen action's becomes the next query's plan.
+                answer = self.client.safe_actions_state(self.scenario, checked, witness=True, plan=self.plan)
             else:
                 answer = self.client.safe_actions(self.scenario, checked)
         except ClientError as error:
@@ -324,6 +329,7 @@ class Shield:
         if self.value_fn is not None and 0 <= wanted < len(mask) and not mask[wanted] and mask.any():
             values = self._values(verdicts)
         selection = select_action(policy_action, mask, values, self.fallback)
+        self.plan = _witness(verdicts, selection.action)
         if selection.intervened:
             self.stats.interventions += 1
         if selection.outcome == "no_safe_action":
@@ -429,8 +435,13 @@ class Shield:
             self._failing = False
             log.warning("forethought: the service answers again (scenario %s)", self.scenario)
 
+    def new_episode(self) -> None:
+        """Forget the plan: the next state does not follow from the last one (a reset)."""
+        self.plan = None
+
     def _failed(self, error: ClientError, policy_action: int) -> Decision:
         self.stats.last_error = error
+        self.plan = None  # the executed action was not judged: no witness to follow
         if not self._failing:
             self._failing = True
             self.stats.outages += 1
@@ -463,3 +474,11 @@ def _one_hot(action: int, n_actions: int) -> NDArray[np.int8]:
     mask = np.zeros(n_actions, dtype=np.int8)
     mask[action] = 1
     return mask
+
+
+def _witness(verdicts: Verdicts, action: int) -> list[int] | None:
+    """The witness that showed ``action`` safe, if the answer carries one (simulator scenarios)."""
+    if verdicts.actions is None or not 0 <= action < len(verdicts.actions):
+        return None
+    verdict = verdicts.actions[action]
+    return list(verdict.witness) if verdict.safe and verdict.witness else None

@@ -108,6 +108,7 @@ class ShieldWrapper(gym.Wrapper[Any, np.int64, Any, np.int64], gym.utils.RecordC
     ) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         self._obs, self._verdicts = obs, None
+        self.shield.new_episode()
         self.episode_interventions = self.episode_failures = self._length = 0
         return obs, info
 

@@ -203,17 +203,22 @@ def test_the_gymnasium_wrapper_shields_through_the_service(live: tuple[str, str]
     url, _ = live
     env = DiscreteCarRacing(observation="state", max_steps=150)
     with Client(url) as client:
-        wrapped = ShieldWrapper(env, Shield(client, "car-racing"), state_fn=lambda _: env.snapshot())
+        shield = Shield(client, "car-racing")
+        wrapped = ShieldWrapper(env, shield, state_fn=lambda _: env.snapshot())
         wrapped.reset(seed=1005)
         rng = np.random.default_rng(3)
-        off = steps = 0
+        off = steps = planned = 0
         truncated = False
         while not truncated:
             _, _, terminated, truncated, info = wrapped.step(int(rng.integers(5)) if steps % 8 else GAS)
             off += int(env.off_track)
             steps += 1
+            planned += shield.plan is not None  # the chosen action's witness goes with the next query
             assert info["shield"]["safe_mask"].shape == (5,)
             if terminated:
                 break
+        assert planned == steps
+        wrapped.reset(seed=1006)
+        assert shield.plan is None  # a new episode: nothing to follow
     assert steps == 150
     assert off == 0
