@@ -134,6 +134,8 @@ def test_the_dense_in_process_shield_answers_as_the_array_path(world: str) -> No
         for name in ("allowed", "no_safe", "candidate_rows", "candidate_actions", "candidate_boards"):
             np.testing.assert_array_equal(getattr(mine, name), getattr(theirs, name), err_msg=name)
     assert (~dense.ask(boards).allowed).any()
+    with pytest.raises(ValueError, match="boards"):  # a typed error, never an answer for a wrong shape
+        dense.ask(np.zeros((2, *graph.boards[0].shape[::-1], 1), dtype=np.uint8)[..., 0].reshape(2, 1, -1))
     oracle.dense = None  # as for a large graph: the packed index and the array path
     packed = OracleShield(oracle).ask(boards)
     np.testing.assert_array_equal(packed.candidate_boards, dense.ask(boards).candidate_boards)

@@ -302,6 +302,7 @@ class OracleShield:
     def __init__(self, oracle: Oracle) -> None:
         self.oracle = oracle
         self._dense = oracle.dense
+        self._board_shape = tuple(oracle.description.board_shape)
         if self._dense is not None:
             safe = oracle.table.safe
             no_safe = np.logical_not(safe.any(axis=1))
@@ -316,7 +317,11 @@ class OracleShield:
         if dense is not None:
             # A uint8 batch of the world's shape is looked up as is: a board the graph holds is a
             # valid board, and any other batch goes the checked way below.
-            shaped = isinstance(boards, np.ndarray) and boards.dtype == np.uint8 and boards.ndim == 3
+            shaped = (
+                isinstance(boards, np.ndarray)
+                and boards.dtype == np.uint8
+                and boards.shape[1:] == self._board_shape
+            )
             checked = boards if shaped else self.oracle.check_boards(boards)
             ids = dense.find_many(checked)
             if len(ids) and ids.min() >= 0:
