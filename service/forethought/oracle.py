@@ -139,7 +139,8 @@ class Oracle:
         # A small graph's rows, unpacked, answer per-step batches by dict lookups and one gather
         # (None for a large graph: the packed index answers, the same answers, slower per board).
         self.dense: DenseRows | None = DenseRows.of(graph)
-        self._safe_int8 = self.table.safe.astype(np.int8)
+        self.safe_masks: NDArray[np.int8] = self.table.safe.astype(np.int8)
+        """(N, A) int8, every graph node's safe mask (Gymnasium's convention)."""
         self._expanded: OrderedDict[bytes, _Row] = OrderedDict()
         self.stats = {"graph_hits": 0, "expansion_cache_hits": 0, "expansions": 0, "unknown": 0}
 
@@ -199,7 +200,7 @@ class Oracle:
             gathered = graph.boards[np.where(has_next, successors, 0).reshape(-1)]  # (B * A, H, W)
             next_boards = np.array(gathered, dtype=np.uint8).reshape(count, n_actions, *gathered.shape[1:])
         next_boards[~has_next] = 0
-        masks = self._safe_int8[at]
+        masks = self.safe_masks[at]
         masks[~hit] = 0
         sources: list[StateSource] = ["graph"] * count
         self.stats["graph_hits"] += int(hit.sum())

@@ -24,6 +24,14 @@ DENSE_LIMIT_BYTES = 64 * 1024 * 1024
 rows; about 200,000 Sokoban boards of 6 x 6 with 4 actions."""
 
 
+def board_keys(boards: NDArray[np.uint8]) -> list[bytes]:
+    """Each board's bytes (C order, uint8) of a batch (B, *shape): the key a dict of boards uses.
+    Slicing one ``tobytes`` of the batch costs less than a numpy view per row."""
+    data = np.ascontiguousarray(boards, dtype=np.uint8).tobytes()
+    cells = boards[0].size if len(boards) else 1
+    return [data[at : at + cells] for at in range(0, len(data), cells)]
+
+
 @dataclass(frozen=True)
 class DenseRows:
     """A small graph's node index as a dict, and its next boards unpacked.
@@ -59,9 +67,7 @@ class DenseRows:
 
     def find_many(self, boards: NDArray[np.uint8]) -> NDArray[np.int64]:
         """(M, *obs_shape) checked uint8 boards -> (M,) node ids, -1 where the graph has none."""
-        count, cells = len(boards), self.next_boards[0].size // max(1, self.has_next.shape[1])
-        if count == 0 or boards[0].size != cells:
-            return np.full(count, -1, dtype=np.int64)
+        if len(boards) == 0 or boards[0].size != prod(self.next_boards.shape[2:]):
+            return np.full(len(boards), -1, dtype=np.int64)
         get = self.ids.get
-        data = np.ascontiguousarray(boards, dtype=np.uint8).tobytes()  # slicing bytes beats row views
-        return np.array([get(data[at : at + cells], -1) for at in range(0, len(data), cells)], dtype=np.int64)
+        return np.array([get(key, -1) for key in board_keys(boards)], dtype=np.int64)

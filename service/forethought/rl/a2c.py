@@ -32,6 +32,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from forethought.envs.base import GridWorldEnv
+from forethought.graph.dense_rows import board_keys
 from forethought.rl.ground_truth import ExactSafety
 from forethought.rl.shielding import ShieldAnswer, VectorShield
 
@@ -189,9 +190,7 @@ class OutputMemo:
     @torch.no_grad()
     def outputs(self, agent: ActorCritic, boards: NDArray[np.uint8]) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, A) logits and (B,) values of ``boards``, computing only the boards not seen yet."""
-        data = np.ascontiguousarray(boards, dtype=np.uint8).tobytes()
-        cells = boards[0].size if len(boards) else 1
-        rows, keys = self._rows, [data[at : at + cells] for at in range(0, len(data), cells)]
+        rows, keys = self._rows, board_keys(boards)
         missing = list(dict.fromkeys(key for key in keys if key not in rows))
         if missing:
             fresh = np.frombuffer(b"".join(missing), dtype=np.uint8).reshape(len(missing), *boards.shape[1:])

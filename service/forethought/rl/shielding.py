@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from forethought.errors import InvalidInputError
+from forethought.graph.dense_rows import board_keys
 from forethought.oracle import Oracle
 
 if TYPE_CHECKING:
@@ -263,14 +264,10 @@ class CandidateMemo:
 
     def predict(self, boards: NDArray[np.uint8]) -> NDArray[np.uint8] | None:
         """The candidate boards of an answer on ``boards``, in its order; None if a state is new."""
-        data, cells = (
-            np.ascontiguousarray(boards, dtype=np.uint8).tobytes(),
-            boards[0].size if len(boards) else 1,
-        )
         known = self._candidates
         parts = []
-        for at in range(0, len(data), cells):
-            part = known.get(data[at : at + cells])
+        for key in board_keys(boards):
+            part = known.get(key)
             if part is None:
                 return None
             parts.append(part)
@@ -281,8 +278,7 @@ class CandidateMemo:
         ends = np.searchsorted(answer.candidate_rows, np.arange(1, len(boards) + 1))
         start = 0
         known = self._candidates
-        for board, end in zip(np.ascontiguousarray(boards, dtype=np.uint8), ends.tolist(), strict=True):
-            key = board.tobytes()
+        for key, end in zip(board_keys(boards), ends.tolist(), strict=True):
             known.pop(key, None)  # re-inserted last: the newest
             known[key] = answer.candidate_boards[start:end]
             start = end

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from forethought.errors import ActionOutOfRangeError, BoardShapeError, CellValueError
+from forethought.graph.dense_rows import board_keys
 from forethought.graph.imagined_graph import ImaginedGraph
 from forethought.oracle import ActionVerdict as CoreActionVerdict
 from forethought.oracle import BatchVerdicts, Oracle, StateVerdict
@@ -129,7 +130,7 @@ class ScenarioRuntime:
         self.n_actions = description.n_actions
         # A small graph's dict index (dense rows) beats the packed hash index per board.
         self._find = oracle.dense.find if oracle.dense is not None else oracle.graph.index.get
-        self._safe = oracle.table.safe.astype(np.int8)  # (N, A)
+        self._safe = oracle.safe_masks  # (N, A) int8
         self._safe_counts = oracle.table.safe.sum(axis=1).astype(np.int64)  # (N,)
         self._reasons = [r.name.lower() for r in _reason_names()]
         self._reason = oracle.table.reason  # (N, A) int8
@@ -280,11 +281,10 @@ class ScenarioRuntime:
         rows = self._next_rows
         if rows is None or boards.ndim != 3 or boards.shape[1:] != (self.height, self.width):
             return None
-        find, cells = self._find, self.height * self.width
-        data = np.ascontiguousarray(boards, dtype=np.uint8).tobytes()
+        find = self._find
         nodes = []
-        for start in range(0, len(data), cells):
-            node = find(data[start : start + cells])
+        for key in board_keys(boards):
+            node = find(key)
             if node is None:
                 return None
             nodes.append(node)
