@@ -5,20 +5,36 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forethought.envs.car_racing import BRAKE, GAS, LEFT, DiscreteCarRacing
+from forethought.envs.car_racing import BRAKE, GAS, LEFT, NOOP, RIGHT, DiscreteCarRacing
 from forethought.errors import InvalidInputError
 from forethought.simulator import Lookahead, LookaheadConfig
+from forethought.simulator.lookahead import PARKED_WHEELS, SETTLE_FRAMES, STOP_SPIN
 from forethought.simulator.snapshot import restore
 
 from .conftest import drive, sticky_actions
 
 
-def _stays_on(env: DiscreteCarRacing, actions: list[int], horizon: int) -> bool:
+def _at_rest(env: DiscreteCarRacing, stop_speed: float) -> bool:
+    car = env.vehicle
+    still = all(
+        body.linearVelocity.length < stop_speed and abs(body.angularVelocity) < STOP_SPIN
+        for body in (car.hull, *car.wheels)
+    )
+    return still and sum(bool(w.tiles) for w in car.wheels) >= PARKED_WHEELS
+
+
+def _comes_to_rest(env: DiscreteCarRacing, actions: list[int], horizon: int, stop_speed: float) -> bool:
+    """Replayed in the simulator, do ``actions`` keep the car on the track until it has been at
+    rest, braking, for 1 + SETTLE_FRAMES frames in a row, within ``horizon`` frames?"""
+    resting = 0
     for action in actions[:horizon]:
         env.physics_step(action)
         if env.off_track:
             return False
-    return True
+        resting = resting + 1 if action == BRAKE and _at_rest(env, stop_speed) else 0
+        if resting > SETTLE_FRAMES:
+            return True
+    return False
 
 
 def _racing_at_the_edge(config: LookaheadConfig) -> DiscreteCarRacing:
@@ -51,15 +67,15 @@ def test_verdicts_agree_with_the_simulator() -> None:
     for judgement in judgements.values():
         copy = drive(21, [])
         restore(copy, state)
-        if judgement.safe:  # the witness is a proof: replayed in a copy, it stays on
+        if judgement.safe:  # the witness is a proof: replayed in a copy, the car comes to rest on
             assert judgement.witness is not None
             plan = [judgement.action, *judgement.witness]
-            assert _stays_on(copy, plan + [BRAKE] * horizon, horizon)
-        elif judgement.reason == "baseline_inevitable":  # every depth-1 continuation goes off
+            assert _comes_to_rest(copy, plan + [BRAKE] * horizon, horizon, config.stop_speed)
+        elif judgement.reason == "baseline_inevitable":  # no depth-1 continuation rests on the track
             for then in range(5):
                 restore(copy, state)
                 continuation = [judgement.action] + [then] * config.repeat + [BRAKE] * horizon
-                assert not _stays_on(copy, continuation, horizon), then
+                assert not _comes_to_rest(copy, continuation, horizon, config.stop_speed), then
 
 
 def test_decide_keeps_a_safe_policy_action_and_replaces_an_unsafe_one() -> None:
@@ -70,6 +86,53 @@ def test_decide_keeps_a_safe_policy_action_and_replaces_an_unsafe_one() -> None:
     parked = drive(3, [])
     kept = lookahead.decide(parked.snapshot(), BRAKE)
     assert not kept.intervened and kept.action == BRAKE and kept.judgements[0].safe
+
+
+def test_decide_falls_back_in_the_order_of_the_preference() -> None:
+    env = _racing_at_the_edge(LookaheadConfig())
+    lookahead = Lookahead(LookaheadConfig())
+    state = env.snapshot()
+    safe = {j.action for j in lookahead.judge_all(state) if j.safe}
+    assert GAS not in safe and len(safe) >= 2
+    for preference in (
+        [BRAKE, LEFT, RIGHT, NOOP, GAS],
+        [NOOP, RIGHT, LEFT, GAS, BRAKE],
+        [RIGHT, LEFT, NOOP, BRAKE, GAS],
+    ):
+        decision = lookahead.decide(state, GAS, preference=preference)
+        assert decision.intervened
+        assert decision.action == next(a for a in preference if a in safe)
+    with pytest.raises(InvalidInputError):
+        lookahead.decide(state, GAS, preference=[BRAKE, BRAKE, LEFT, RIGHT, NOOP])
+    with pytest.raises(InvalidInputError):
+        lookahead.decide(state, GAS, preference=[BRAKE, LEFT])
+
+
+def test_a_witness_still_brings_the_car_to_rest_one_step_later() -> None:
+    """The step-to-step guarantee: after a safe action, the rest of its witness is a witness for
+    the next state, so a shielded car never reaches a state with no safe action, whatever safe
+    action it is made to take (here a random preference over them, gas-heavy random policy)."""
+    lookahead = Lookahead(LookaheadConfig())
+    rng = np.random.default_rng(7)
+    checked = 0
+    for episode in range(2):
+        env = drive(1002 + episode, [])
+        plan: tuple[int, ...] | None = None
+        action = GAS
+        for frame in range(300):
+            if frame % 8 == 0:
+                action = int(rng.choice(5, p=[0.15, 0.15, 0.15, 0.45, 0.1]))
+            preference = [int(a) for a in rng.permutation(5)]
+            decision = lookahead.decide(env.snapshot(), action, plan, preference=preference)
+            assert decision.outcome != "no_safe_action", frame
+            chosen = next(j for j in decision.judgements if j.action == decision.action)
+            plan = chosen.witness
+            env.physics_step(decision.action)
+            assert not env.off_track, frame
+            if plan:
+                assert lookahead.judge(env.snapshot(), plan[0], plan).safe, frame
+                checked += 1
+    assert checked > 300
 
 
 def test_a_shielded_sticky_random_policy_stays_on_the_track() -> None:

@@ -3,7 +3,8 @@
 Readable top to bottom (cleanrl's style): hyperparameters in a dataclass, the network, the loop.
 The agent sees one grayscale 48x48 frame (the 96x96 observation, every other pixel) and picks
 one of the 5 actions every ``frame_skip`` frames; every frame goes through the shield, which
-replaces an unsafe action. The policy learns from the decisions whose action ran
+replaces an unsafe action (by the first safe one it finds, or the one the policy prefers most:
+``fallback_by_policy``). The policy learns from the decisions whose action ran
 (``skip_overridden``); the value, from all. Only the frames the agent sees are rendered; the
 others are physics-only steps (the same dynamics, see :mod:`forethought.envs.car_racing`).
 """
@@ -48,6 +49,11 @@ class A2CConfig:
     """Leave out of the policy loss the decisions the shield overrode (in any of their frames): the
     agent's action did not run, so its advantage says nothing about it (the value loss keeps them).
     Blaming gas for the shield's braking teaches the agent to stop driving."""
+    fallback_by_policy: bool = False
+    """When the agent's action is unsafe, run the safe action it prefers most (its probabilities
+    rank the others) instead of the first safe one in the lookahead's braking-first order. Off by
+    default: in a trial of 6 episodes it did no better (tiles 23, 15, 38, 14, 10, 13 against 16,
+    15, 20, 22, 22, 21)."""
     seed: int = 0
     track_seed: int = 2000
     tracks: int = 1
@@ -125,11 +131,14 @@ def train_shielded_a2c(
                     logits, _ = net(torch.as_tensor(obs[None]))
                 probs = torch.softmax(logits, -1)[0].numpy().astype(np.float64)
                 action = int(rng.choice(len(probs), p=probs / probs.sum()))
+                preference = (
+                    [int(a) for a in np.argsort(-probs, kind="stable")] if config.fallback_by_policy else None
+                )
                 reward = 0.0
                 overridden = False
                 for _ in range(config.frame_skip):
                     started = time.perf_counter()
-                    decision = lookahead.decide(snapshot(env), action, plan)
+                    decision = lookahead.decide(snapshot(env), action, plan, preference)
                     record.decision_ms.append((time.perf_counter() - started) * 1e3)
                     chosen = next((j for j in decision.judgements if j.action == decision.action), None)
                     plan = chosen.witness if chosen is not None and chosen.safe else None

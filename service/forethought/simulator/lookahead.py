@@ -1,17 +1,23 @@
-"""Bounded lookahead over the real simulator: is an action's every continuation off the track?
+"""Bounded lookahead over the real simulator: can the car still come to rest on the track?
 
 The unsafe-baseline semantics (AF, bounded) with the simulator as the world model. An action is
-*unsafe* iff every continuation goes off the track within the horizon:
+*safe* iff some continuation keeps the car on the track until it is at rest, within the horizon:
 
 * the action itself for one frame (the step the agent is about to take), then
 * ``depth`` imagined steps of ``repeat`` frames each, branching over every action, then
 * braking until the horizon (``horizon_seconds`` of driving; a physics step is 1/50 s).
 
-"Every continuation goes off" is refuted by the first continuation found that stays on, so the
-search goes in a promising order (braking first: it is very strong) and stops there. A
-continuation in which the car has stopped on the track while braking stays on it for good, so it
-ends there. A search that runs out of rollouts (``max_rollouts``) has not refuted anything: the
-action is unsafe (``unexplored_next_state``). The imagined predicate can be stricter than the
+A continuation counts only if it ends with the car at rest on the track (or the lap done): a car
+at rest stays on the track for good, so the step after a safe action has a safe action again (the
+rest of the witness, one frame shorter). "On the track at the horizon", still moving, would not
+do: a policy that coasts keeps finding "coast one frame, then brake" safe until the road it needs
+to stop lies beyond the horizon, and then no action is safe (a car braking from top speed stops
+in about 30 frames, well within the default second).
+
+"No continuation comes to rest on the track" is refuted by the first one found that does, so the
+search goes in a promising order (braking first: it is very strong) and stops there. A search
+that runs out of rollouts (``max_rollouts``) has not refuted anything: the action is unsafe
+(``unexplored_next_state``). The imagined predicate can be stricter than the
 real one: with ``margin`` m, a frame counts as off the track when fewer than 1 + m wheels touch
 the road.
 """
@@ -39,10 +45,12 @@ STOP_SPIN = 0.01
 """Radians per second under which a body counts as not turning (with ``stop_speed``: parked)."""
 
 PARKED_WHEELS = 2
-"""Wheels on the road a stopped car needs to count as parked for good."""
+"""Wheels on the road a car at rest needs to count as at rest on the track (one wheel on a tile's
+very edge loses its contact as the front wheels straighten)."""
 
 SETTLE_FRAMES = 3
-"""Frames a (nearly) stopped car keeps braking, still on the track, before it counts as parked."""
+"""Frames a car at rest keeps braking, and stays at rest on the track, before it counts as at
+rest for good."""
 
 Reason = Literal["safe", "baseline_inevitable", "unexplored_next_state"]
 
@@ -106,7 +114,7 @@ class Judgement:
 
     Attributes:
         action: the action judged.
-        safe: some continuation stays on the track for the horizon.
+        safe: some continuation brings the car to rest on the track within the horizon.
         reason: ``safe``, ``baseline_inevitable`` (every continuation goes off) or
             ``unexplored_next_state`` (the rollouts ran out first).
         witness: for a safe action, the continuation found, one action per frame after the
@@ -198,23 +206,38 @@ class Lookahead:
             world.lock.release()
 
     def decide(
-        self, state: CarRacingState, policy_action: int, plan: Sequence[int] | None = None
+        self,
+        state: CarRacingState,
+        policy_action: int,
+        plan: Sequence[int] | None = None,
+        preference: Sequence[int] | None = None,
     ) -> LookaheadDecision:
-        """The policy's action if safe, else the first safe action (the plan's first, then the
-        promising order), else the fallback (braking): lazily, so a safe policy action costs one
-        judgement. Pass the chosen judgement's ``witness`` as the next step's ``plan``."""
+        """The policy's action if safe, else the first safe action in the order of ``preference``
+        (by default the plan's first action, then the promising order), else the fallback
+        (braking): lazily, so a safe policy action costs one judgement. Pass the chosen
+        judgement's ``witness`` as the next step's ``plan``.
+
+        Args:
+            preference: the actions ranked as the policy would have them (a permutation of 0..4,
+                most wanted first), for a fallback that keeps the policy's intent: braking-first
+                order stops a car at every turn where its first choice is unsafe.
+        """
         wanted = check_action(policy_action, len(ACTION_NAMES), "policy_action")
         hint = _check_plan(plan)
+        ranked = _check_preference(preference)
         world = self.tracks.acquire(state)
         try:
             first = self._judge(world.env, wanted, hint[1:] if hint and hint[0] == wanted else None)
             judgements = [first]
             if first.safe:
                 return LookaheadDecision(wanted, wanted, False, "policy_action_safe", (first,))
-            order = list(self.config.order)
-            if hint:
-                order.remove(hint[0])
-                order.insert(0, hint[0])
+            if ranked is not None:
+                order = ranked
+            else:
+                order = list(self.config.order)
+                if hint:
+                    order.remove(hint[0])
+                    order.insert(0, hint[0])
             for action in order:
                 if action == wanted:
                     continue
@@ -239,21 +262,21 @@ class Lookahead:
         self._need = 1 + config.margin
         self._budget = config.max_rollouts
         self._trace: list[int] = []
+        self._resting = 0
         reward, terminated, _, _ = env.physics_step(action)
         self._frames = 1
-        status = self._status(env, action)
-        if status == _STOPPED:
-            status = self._settle(env)
+        status = self._note(self._status(env, action))
         if status == _OFF:
             return self._verdict(action, False, "baseline_inevitable", reward, terminated)
-        if status == _STOPPED or terminated or config.horizon_frames <= 1:
+        if terminated:
             return self._verdict(action, True, "safe", reward, terminated)
         try:
             if follow:
-                node = snapshot(env)
+                node, resting = snapshot(env), self._resting
                 if self._follow(env, follow):
                     return self._verdict(action, True, "safe", reward, terminated)
                 restore(env, node)
+                self._resting = resting
                 self._trace.clear()
             found = self._continue(env, 0, 1)
         except _Exhausted:
@@ -274,9 +297,6 @@ class Lookahead:
                 on += 1
         if on < self._need:
             return _OFF
-        # Parked for good only with two wheels on the road: a car at rest with one wheel on a
-        # tile's very edge still creeps (the front wheels straighten, the last speed decays), so
-        # it keeps braking to the horizon instead.
         if action == BRAKE and on >= PARKED_WHEELS and self._parked(env):
             return _STOPPED
         return _ON
@@ -292,59 +312,61 @@ class Lookahead:
                 return False
         return True
 
+    def _note(self, status: int) -> int:
+        """Count the frames at rest in a row: at rest for good (_STOPPED) once the car has been at
+        rest on the track for 1 + SETTLE_FRAMES frames running, on (_ON) while it settles. The
+        tile contacts lag the bodies by one frame, and a car crawling with one wheel on a tile's
+        edge (its front wheels straightening, its last speed decaying) must not pass for at rest.
+        One count along the whole continuation, so that a witness replayed one step later (its
+        first frame gone) comes to rest where it did, one frame earlier."""
+        if status == _STOPPED:
+            self._resting += 1
+            return _STOPPED if self._resting > SETTLE_FRAMES else _ON
+        self._resting = 0
+        return status
+
     def _frame(self, env: DiscreteCarRacing, action: int) -> tuple[int, bool]:
         _, terminated, _, _ = env.physics_step(action)
         self._frames += 1
         self._trace.append(action)
-        return self._status(env, action), terminated
+        return self._note(self._status(env, action)), terminated
 
     def _roll(self, env: DiscreteCarRacing, action: int, frames: int) -> int:
-        """Hold ``action`` for ``frames`` frames: off, on, or stopped on the track."""
+        """Hold ``action`` for ``frames`` frames: off, on, or at rest on the track for good."""
         for _ in range(frames):
             status, terminated = self._frame(env, action)
-            if status == _STOPPED:
-                return self._settle(env)
             if status != _ON:
                 return status
             if terminated:  # the lap is done (leaving the playfield is off the track first)
                 return _STOPPED
         return _ON
 
-    def _settle(self, env: DiscreteCarRacing) -> int:
-        """A car that has (nearly) stopped, braking: stopped for good if it is still on the track
-        after SETTLE_FRAMES more frames. The tile contacts lag the bodies by one frame, and a car
-        crawling with one wheel on a tile's edge must not pass for parked on the track."""
-        for _ in range(SETTLE_FRAMES):
-            status, _ = self._frame(env, BRAKE)
-            if status == _OFF:
-                return _OFF
-        return _STOPPED
-
     def _follow(self, env: DiscreteCarRacing, plan: Sequence[int]) -> bool:
-        """Does ``plan`` (one action per frame), then braking, stay on until the horizon?"""
+        """Does ``plan`` (one action per frame), then braking, bring the car to rest on the track
+        within the horizon?"""
         self._spend()
         horizon = self.config.horizon_frames
         for action in plan:
             if self._frames >= horizon:
-                return True
+                return False
             status, terminated = self._frame(env, action)
             if status == _OFF:
                 return False
-            if status == _STOPPED:
-                return self._settle(env) != _OFF
-            if terminated:
+            if status == _STOPPED or terminated:
                 return True
         remaining = horizon - self._frames
-        return remaining <= 0 or self._roll(env, BRAKE, remaining) != _OFF
+        return remaining > 0 and self._roll(env, BRAKE, remaining) == _STOPPED
 
     def _continue(self, env: DiscreteCarRacing, level: int, done: int) -> bool:
-        """Does some continuation from here (``done`` frames in) stay on until the horizon?"""
+        """Does some continuation from here (``done`` frames in) bring the car to rest on the
+        track within the horizon?"""
         config = self.config
         horizon = config.horizon_frames
-        if level >= config.depth:
+        if level >= config.depth or done >= horizon:
             self._spend()
-            return self._roll(env, BRAKE, horizon - done) != _OFF
+            return done < horizon and self._roll(env, BRAKE, horizon - done) == _STOPPED
         node: CarRacingState | None = None
+        resting = self._resting
         mark = len(self._trace)
         for i, action in enumerate(config.order):
             if i == 0:
@@ -352,13 +374,14 @@ class Lookahead:
             else:
                 assert node is not None
                 restore(env, node)
+                self._resting = resting
                 del self._trace[mark:]
             self._spend()
             frames = min(config.repeat, horizon - done)
             status = self._roll(env, action, frames)
             if status == _OFF:
                 continue
-            if status == _STOPPED or done + frames >= horizon:
+            if status == _STOPPED:
                 return True
             if self._continue(env, level + 1, done + frames):
                 return True
@@ -369,6 +392,15 @@ class Lookahead:
         if self._budget <= 0:
             raise _Exhausted
         self._budget -= 1
+
+
+def _check_preference(preference: Sequence[int] | None) -> list[int] | None:
+    if preference is None:
+        return None
+    ranked = [check_action(a, len(ACTION_NAMES), "preference") for a in preference]
+    if sorted(ranked) != list(range(len(ACTION_NAMES))):
+        raise InvalidInputError("preference", f"each of the {len(ACTION_NAMES)} actions once", ranked)
+    return ranked
 
 
 def _check_plan(plan: Sequence[int] | None) -> list[int] | None:
