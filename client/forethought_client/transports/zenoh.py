@@ -23,7 +23,7 @@ from forethought_client.errors import (
     ServiceUnavailableError,
 )
 from forethought_client.transports.base import Request, Response
-from forethought_client.wire import JSON_MEDIA_TYPE, KEY_PREFIX, key_expr
+from forethought_client.wire import JSON_MEDIA_TYPE, KEY_PREFIX, PROBLEM_MEDIA_TYPE, key_expr
 
 __all__ = ["ZenohTransport", "session_config"]
 
@@ -36,6 +36,9 @@ def _zenoh() -> Any:
             "the zenoh transport needs eclipse-zenoh: pip install 'forethought-client[zenoh]'"
         ) from exc
     return zenoh
+
+
+_KEYS_KEPT = 4096  # key expressions remembered (scenarios x operations; a bound)
 
 
 def session_config(
@@ -96,7 +99,11 @@ class ZenohTransport:
         self._config = config
         self._owned = session is None
         self._session = session
-        self._encodings: dict[str, Any] = {}
+        self._encodings: dict[str, Any] = {
+            media_type: self._zenoh.Encoding(media_type)
+            for media_type in (JSON_MEDIA_TYPE, PROBLEM_MEDIA_TYPE)
+        }
+        self._keys: dict[tuple[str | None, str], str] = {}  # (scenario, operation) -> key expression
         self._closed = False
         if session is None:
             # A peer session always opens; a client one needs its router up. If it is down, the
@@ -113,20 +120,24 @@ class ZenohTransport:
         return self._open()
 
     def handle(self, request: Request, timeout: float) -> Response:
-        return self.submit(request, timeout)()
+        return self._wait(self._get(request, timeout), request, timeout, time.monotonic())
 
     def submit(self, request: Request, timeout: float) -> Callable[[], Response]:
         """Send ``request`` now (a zenoh get returns at once, its replies come into a channel) and
         return what waits for the answer: the caller computes meanwhile (see
         :meth:`~forethought_client.Client.submit_safe_masks`)."""
+        start = time.monotonic()
+        replies = self._get(request, timeout)
+        return lambda: self._wait(replies, request, timeout, start)
+
+    def _get(self, request: Request, timeout: float) -> Any:
         session = self._open()
         key = self._key(request)
         encoding = self._encodings.get(request.media_type)
         if encoding is None:
             encoding = self._encodings[request.media_type] = self._zenoh.Encoding(request.media_type)
-        start = time.monotonic()
         try:
-            replies = session.get(
+            return session.get(
                 key,
                 payload=request.body or None,
                 encoding=encoding if request.body else None,
@@ -135,24 +146,22 @@ class ZenohTransport:
         except self._zenoh.ZError as exc:
             raise ServiceUnavailableError(f"zenoh get on {key} failed: {exc}") from exc
 
-        def wait() -> Response:
-            try:
-                for reply in replies:
-                    sample = reply.ok
-                    if sample is not None:
-                        return Response(True, sample.payload.to_bytes(), self._media_type(sample.encoding))
-                    error = reply.err
-                    return Response(False, error.payload.to_bytes(), self._media_type(error.encoding))
-            except self._zenoh.ZError as exc:
-                raise ServiceUnavailableError(f"zenoh get on {key} failed: {exc}") from exc
-            elapsed = time.monotonic() - start
-            if elapsed >= 0.9 * timeout:
-                raise QueryTimeoutError(f"no reply on {key} within {timeout:.3g} s")
-            raise ServiceUnavailableError(
-                f"no queryable answered on {key} (is the service up at {self.connect}?)"
-            )
-
-        return wait
+    def _wait(self, replies: Any, request: Request, timeout: float, start: float) -> Response:
+        """The first reply of a get, as a :class:`Response` (a timeout or no queryable: typed errors)."""
+        try:
+            for reply in replies:
+                sample = reply.ok
+                if sample is not None:
+                    return Response(True, sample.payload.to_bytes(), self._media_type(sample.encoding))
+                error = reply.err
+                return Response(False, error.payload.to_bytes(), self._media_type(error.encoding))
+        except self._zenoh.ZError as exc:
+            raise ServiceUnavailableError(f"zenoh get on {self._key(request)} failed: {exc}") from exc
+        if time.monotonic() - start >= 0.9 * timeout:
+            raise QueryTimeoutError(f"no reply on {self._key(request)} within {timeout:.3g} s")
+        raise ServiceUnavailableError(
+            f"no queryable answered on {self._key(request)} (is the service up at {self.connect}?)"
+        )
 
     def close(self) -> None:
         self._closed = True
@@ -174,14 +183,23 @@ class ZenohTransport:
         return self._session
 
     def _key(self, request: Request) -> str:
+        known = self._keys.get((request.scenario, request.operation))
+        if known is not None:
+            return known
         if request.operation == "scenarios":
-            return f"{self.prefix}/scenarios"
-        if request.scenario is None:
+            key = f"{self.prefix}/scenarios"
+        elif request.scenario is None:
             raise ProtocolError(f"operation {request.operation!r} needs a scenario")
-        return key_expr(request.scenario, request.operation, self.prefix)
+        else:
+            key = key_expr(request.scenario, request.operation, self.prefix)
+        if len(self._keys) < _KEYS_KEPT:
+            self._keys[(request.scenario, request.operation)] = key
+        return key
 
-    @staticmethod
-    def _media_type(encoding: Any) -> str:
+    def _media_type(self, encoding: Any) -> str:
+        for media_type, known in self._encodings.items():  # the replies' usual encodings: no parse
+            if encoding == known:
+                return media_type
         text = str(encoding) if encoding is not None else ""
         text = text.split(";", 1)[0].strip().lower()
         return text or JSON_MEDIA_TYPE
