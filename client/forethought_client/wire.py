@@ -484,11 +484,12 @@ class ExactModel(WireModel):
 class SimulatorModel(WireModel):
     """The real simulator as the world model, imagining by bounded lookahead (car racing).
 
-    An action is unsafe iff every continuation goes off the track within the horizon: the first
-    action for one frame, then ``depth`` imagined steps of ``repeat`` frames each over every
-    action (braking first), then braking to the horizon. A continuation that stops on the track
-    stays on it. ``margin`` makes the imagined predicate stricter than the real one: imagined
-    off track when fewer than 1 + margin wheels touch the road.
+    An action is safe iff some continuation keeps the car on the track until it is at rest,
+    within the horizon: the action for one frame, then ``depth`` imagined steps of ``repeat``
+    frames each over every action (braking first), then braking to the horizon. A car at rest
+    stays on the track, so the rest of a safe action's witness is a witness one step later.
+    ``margin`` makes the imagined predicate stricter than the real one: imagined off track when
+    fewer than 1 + margin wheels touch the road.
     """
 
     kind: Literal["simulator"] = "simulator"

@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 
 def add_lookahead_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("car-racing lookahead")
-    group.add_argument("--horizon-seconds", type=float, default=1.0, help="driving a continuation survives")
+    group.add_argument("--horizon-seconds", type=float, default=1.0, help="time to come to rest on the track")
     group.add_argument("--depth", type=int, default=2, help="imagined steps that branch over every action")
     group.add_argument("--repeat", type=int, default=8, help="frames per imagined step")
     group.add_argument("--margin", type=int, default=0, help="imagined off track below 1 + margin wheels on")
@@ -66,7 +66,7 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--car-queries", type=int, default=1000, help="recorded states replayed per transport")
     group.add_argument("--no-service", action="store_true", help="in-process only")
     for flag, kind, default, text in (
-        ("--horizon-seconds", float, 1.0, "driving a continuation survives"),
+        ("--horizon-seconds", float, 1.0, "time to come to rest on the track"),
         ("--depth", int, 2, "imagined steps that branch over every action"),
         ("--repeat", int, 8, "frames per imagined step"),
         ("--margin", int, 0, "imagined off track below 1 + margin wheels on"),

@@ -60,7 +60,7 @@ class LookaheadConfig:
     """How far and how wide the lookahead imagines (see the module docstring).
 
     Attributes:
-        horizon_seconds: how much driving every continuation must survive.
+        horizon_seconds: the time within which a continuation must bring the car to rest on the track.
         depth: imagined steps that branch over every action before the braking tail.
         repeat: frames per imagined step.
         margin: imagined off track when fewer than 1 + margin wheels touch the road.
