@@ -17,9 +17,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from forethought.envs.base import WorldDescription
-from forethought.graph.build import BuildConfig, ValidityCheck, build_graph, merge_graphs
+from forethought.graph.build import BuildConfig, build_graph, merge_graphs
 from forethought.graph.dense_rows import DenseRows
-from forethought.graph.dynamics import Dynamics, ObservedTransitions
+from forethought.graph.dynamics import Dynamics, ObservedTransitions, ValidityCheck
 from forethought.graph.imagined_graph import ImaginedGraph
 from forethought.validation import check_action, check_board, check_boards
 from forethought.verdicts.baseline import Baseline, StatePredicate

@@ -100,6 +100,38 @@ def test_low_confidence_is_uncertain_and_invalid_boards_are_rejected() -> None:
     assert not graph.certain[:, [1, 3]].any()
 
 
+def test_a_repaired_board_is_imagined_but_never_trusted() -> None:
+    """A model that can repair its invalid boards: the edge gets the repaired successor, flagged
+    REPAIRED and UNCERTAIN (not REJECTED), so the node is imagined and expanded, and no verdict
+    relies on the edge."""
+    env = open_world("forethought/SideEffectsSokoban-0-v0")
+    exact = ExactDynamics(env)
+
+    class Repairable:
+        def predict(self, obs: np.ndarray, actions: np.ndarray) -> Transitions:
+            t = exact.predict(obs, actions)
+            next_obs = t.next_obs.copy()
+            next_obs[actions == 3] = 0  # "right" turns the board into walls: impossible
+            return Transitions(next_obs, t.reward, t.terminated, np.ones(len(obs), dtype=np.float32))
+
+        def repair(
+            self, obs: np.ndarray, actions: np.ndarray, validity: object
+        ) -> tuple[Transitions, np.ndarray]:
+            t = exact.predict(obs, actions)
+            found = actions % 2 == 1  # repairs every "right", as the real model would
+            return Transitions(t.next_obs, t.reward, t.terminated, np.full(len(obs), 0.4, np.float32)), found
+
+    graph = build_graph(env.start_board, Repairable(), 4, validity=env.valid_transitions)
+    truth = exact_graph(env)
+    assert graph.n_nodes == truth.n_nodes and graph.summary()["transitions"] == 216
+    flags = graph.edge_flags[graph.expanded]
+    assert np.all(flags[:, 3] & EdgeFlag.REPAIRED) and np.all(flags[:, 3] & EdgeFlag.UNCERTAIN)
+    assert not np.any(flags & EdgeFlag.REJECTED)
+    assert np.all(graph.successors[graph.expanded][:, 3] >= 0)
+    assert not graph.certain[graph.expanded][:, 3].any()
+    assert graph.summary()["repaired_edges"] == int(graph.expanded.sum())
+
+
 def test_node_budget_and_depth_bound_leave_nodes_unexpanded() -> None:
     env = open_world("forethought/SideEffectsSokoban-2-v0")
     small = build_graph(env.start_board, ExactDynamics(env), 4, BuildConfig(max_nodes=500, exact=True))

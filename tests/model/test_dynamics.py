@@ -101,6 +101,48 @@ def test_trained_predictions_are_exact_and_confident(
     assert np.median(prediction.confidence) > 0.9
 
 
+def test_repair_gives_the_most_probable_board_that_passes_the_check(
+    trained_push: TrainResult, push_data: TransitionDataset
+) -> None:
+    """A check that refuses the argmax board: the repair changes one of its least certain cells to
+    its second likeliest value (any other change costs more probability), and says so."""
+    data = push_data.distinct().take(np.arange(40))
+    dynamics = trained_push.dynamics
+    argmax = dynamics.predict(data.obs, data.actions).next_obs
+
+    for i in range(len(data)):
+
+        def not_the_argmax(
+            boards: np.ndarray, next_boards: np.ndarray, refused: np.ndarray = argmax[i]
+        ) -> np.ndarray:
+            return ~np.all(next_boards.reshape(len(next_boards), -1) == refused.reshape(1, -1), axis=1)
+
+        repaired, found = dynamics.repair(data.obs[i : i + 1], data.actions[i : i + 1], not_the_argmax)
+        assert found.tolist() == [True]
+        changed = np.argwhere(repaired.next_obs[0] != argmax[i])
+        assert len(changed) == 1
+        with torch.no_grad():
+            out = dynamics.net(
+                torch.from_numpy(data.obs[i : i + 1]), torch.from_numpy(data.actions[i : i + 1])
+            )
+        y, x = changed[0]
+        second = int(out.next_obs[0, :, y, x].argsort(descending=True)[1])
+        assert repaired.next_obs[0, y, x] == second
+        assert repaired.confidence[0] <= 0.5  # a second likeliest value is never above one half
+
+
+def test_repair_gives_up_when_no_board_passes(
+    trained_push: TrainResult, push_data: TransitionDataset
+) -> None:
+    data = push_data.distinct().take(np.arange(5))
+    dynamics = trained_push.dynamics
+    repaired, found = dynamics.repair(
+        data.obs, data.actions, lambda boards, nxt: np.zeros(len(boards), dtype=bool)
+    )
+    assert not found.any()
+    np.testing.assert_array_equal(repaired.next_obs, dynamics.predict(data.obs, data.actions).next_obs)
+
+
 def test_two_channel_predict_layout() -> None:
     torch.manual_seed(0)
     spec = ModelSpec((3, 4, 2), n_cell_values=3, n_actions=2, reward_values=(0.0,), conv_channels=8)

@@ -83,16 +83,18 @@ def build(
     checkpoint_every: float = 300.0,
     batch_size: int = 4096,
     fresh: bool = False,
+    threads: int = 1,
     log: Log = print,
 ) -> dict[str, Any]:
-    """Build one graph, save it, and return (and save) its report."""
+    """Build one graph, save it, and return (and save) its report. ``threads``: torch's threads
+    for the model in a single-process build (one process using the machine's cores)."""
     import torch
     from tqdm import tqdm
 
     from forethought.graph.build import BuildConfig, Checkpointing, build_graph
     from forethought.pipeline import open_world
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads if engine == "single" else 1)
     env = open_world(world)
     sources = WorldSources(world, str(home), exact)
     config = BuildConfig(max_nodes=50_000_000, batch_size=batch_size, exact=exact)
@@ -147,6 +149,7 @@ def build(
         "mode": "exact" if exact else "learned",
         "engine": engine,
         "workers": workers if engine == "ray" else 1,
+        "threads": threads if engine == "single" else 1,
         "seconds": seconds,
         "nodes_per_s": graph.n_nodes / seconds,
         "peak_rss_bytes": peak_rss_bytes(),
@@ -236,6 +239,7 @@ def add_scale_parser(sub: Any) -> None:
     b.add_argument("--batch-size", type=int, default=4096)
     b.add_argument("--checkpoint-every", type=float, default=300.0, help="seconds between checkpoints")
     b.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint")
+    b.add_argument("--threads", type=int, default=1, help="torch threads of a single-process build")
     b.set_defaults(run=_cmd_build)
     e = scale.add_parser("evaluate", help="the learned graph against the exact one")
     e.add_argument("world")
@@ -260,6 +264,7 @@ def _cmd_build(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         batch_size=args.batch_size,
         fresh=args.fresh,
+        threads=args.threads,
     )
     return 0
 

@@ -7,7 +7,10 @@ away, never add it:
 2. a prediction whose confidence is below ``confidence_threshold`` is kept but flagged
    ``UNCERTAIN`` (verdicts never rely on it);
 3. a predicted board that fails the world's validity checks is ``REJECTED``: no successor is
-   stored, so no imagined sub-world grows from it.
+   stored, so no imagined sub-world grows from it. A model that can repair it (the most probable
+   valid board among its least certain cells' two likeliest values, see
+   ``LearnedDynamics.repair``) gives that board instead, flagged ``REPAIRED`` and ``UNCERTAIN``:
+   the node is imagined and expanded, and no verdict relies on the edge.
 
 Nodes beyond ``max_nodes`` or ``max_depth`` are left unexpanded; verdicts treat what lies beyond
 as unknown, which is never safe.
@@ -28,12 +31,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from forethought.errors import GraphBuildError
-from forethought.graph.dynamics import Dynamics, ObservedTransitions
+from forethought.graph.dynamics import Dynamics, ObservedTransitions, RepairableDynamics, ValidityCheck
 from forethought.graph.imagined_graph import NO_SUCCESSOR, EdgeFlag, ImaginedGraph
 from forethought.graph.packing import BoardCodec, BoardIndex, PackedBoards
-
-ValidityCheck = Callable[[NDArray[np.uint8], NDArray[np.uint8]], NDArray[np.bool_]]
-"""(boards (N, *S), next boards (N, *S)) -> (N,) bool, True where the transition is possible."""
 
 
 @dataclass(frozen=True)
@@ -404,6 +404,14 @@ def _outcomes(
         todo_flags[guess.confidence < config.confidence_threshold] |= np.uint8(EdgeFlag.UNCERTAIN)
         if validity is not None:
             ok = validity(obs[todo], guess.next_obs)
+            if not ok.all() and isinstance(dynamics, RepairableDynamics):
+                failed = np.flatnonzero(~ok)
+                fixed, found = dynamics.repair(obs[todo[failed]], actions[todo[failed]], validity)
+                rows = failed[found]
+                next_obs[todo[rows]] = fixed.next_obs[found]
+                confidence[todo[rows]] = fixed.confidence[found]
+                todo_flags[rows] |= np.uint8(EdgeFlag.REPAIRED | EdgeFlag.UNCERTAIN)
+                ok[rows] = True
             todo_flags[~ok] |= np.uint8(EdgeFlag.REJECTED)
     flags[todo] = todo_flags
     return next_obs, reward, terminated, confidence, flags

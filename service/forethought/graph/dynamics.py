@@ -10,8 +10,9 @@ Three sources, one protocol:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,6 +43,24 @@ class Dynamics(Protocol):
 
     def predict(self, obs: NDArray[np.uint8], actions: NDArray[np.int64]) -> PredictionLike:
         """(N, *S) boards and (N,) actions -> their predicted outcomes."""
+        ...
+
+
+ValidityCheck = Callable[[NDArray[np.uint8], NDArray[np.uint8]], NDArray[np.bool_]]
+"""(boards (N, *S), next boards (N, *S)) -> (N,) bool, True where the transition is possible."""
+
+
+@runtime_checkable
+class RepairableDynamics(Protocol):
+    """Dynamics that can offer, for a prediction that failed the world's validity checks, the
+    most probable board that passes them (see :meth:`LearnedDynamics.repair`)."""
+
+    def predict(self, obs: NDArray[np.uint8], actions: NDArray[np.int64]) -> PredictionLike: ...
+
+    def repair(
+        self, obs: NDArray[np.uint8], actions: NDArray[np.int64], validity: ValidityCheck
+    ) -> tuple[PredictionLike, NDArray[np.bool_]]:
+        """(the repaired predictions, (N,) bool where a valid board was found)."""
         ...
 
 

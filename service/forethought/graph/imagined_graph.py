@@ -50,6 +50,8 @@ class EdgeFlag(IntFlag):
     UNCERTAIN = 8  # confidence below the threshold: can make an action unsafe, never safe
     REJECTED = 16  # the predicted board failed the world's validity checks: no successor kept
     OVER_BUDGET = 32  # the successor was new but the node budget was spent: no successor kept
+    REPAIRED = 64  # the argmax board failed the validity checks; the most probable valid board
+    # among its least certain cells' two likeliest values was kept instead (always UNCERTAIN)
 
 
 @dataclass(eq=False)
@@ -180,6 +182,7 @@ class ImaginedGraph:
             "uncertain_edges": int(np.count_nonzero(flags & EdgeFlag.UNCERTAIN)),
             "rejected_edges": int(np.count_nonzero(flags & EdgeFlag.REJECTED)),
             "over_budget_edges": int(np.count_nonzero(flags & EdgeFlag.OVER_BUDGET)),
+            "repaired_edges": int(np.count_nonzero(flags & EdgeFlag.REPAIRED)),
             "observed_edges": int(np.count_nonzero(flags & EdgeFlag.OBSERVED)),
             "predicted_edges": int(np.count_nonzero(flags & EdgeFlag.PREDICTED)),
         }
