@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forethought.errors import ActionOutOfRangeError, BoardShapeError, CellValueError
+from forethought.errors import ActionOutOfRangeError, BoardShapeError, CellValueError, InvalidInputError
 from forethought.graph.build import BuildConfig, build_graph
 from forethought.graph.dynamics import ExactDynamics
 from forethought.graph.imagined_graph import ImaginedGraph
@@ -32,6 +32,34 @@ def test_answers_come_from_the_graph(full: Oracle) -> None:
     nxt = verdict.actions[2].next_board
     assert nxt is not None and full.graph.find(nxt) is not None
     assert full.is_safe(env.start_board, 1).safe is False
+
+
+def test_node_verdicts_equal_board_verdicts(full: Oracle) -> None:
+    """What the service answers from a node it found: the same verdicts as a lookup by board."""
+    graph = full.graph
+    for node in np.flatnonzero(graph.expanded):
+        board = graph.boards[int(node)]
+        for witness in (False, True):
+            by_node = full.node_verdict(int(node), witness=witness)
+            by_board = full.safe_actions(board, witness=witness)
+            assert by_node.source == by_board.source == "graph"
+            np.testing.assert_array_equal(by_node.board, board)
+            for a, b in zip(by_node.actions, by_board.actions, strict=True):
+                assert (a.safe, a.reason, a.reward, a.terminated, a.confidence, a.witness) == (
+                    b.safe,
+                    b.reason,
+                    b.reward,
+                    b.terminated,
+                    b.confidence,
+                    b.witness,
+                )
+                assert (a.next_board is None) == (b.next_board is None)
+                if a.next_board is not None:
+                    np.testing.assert_array_equal(a.next_board, b.next_board)
+    with pytest.raises(InvalidInputError):
+        full.node_verdict(graph.n_nodes)
+    with pytest.raises(InvalidInputError):
+        full.node_verdict(-1)
 
 
 def test_batch_masks_equal_single_answers(full: Oracle) -> None:

@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from forethought.envs.base import WorldDescription
+from forethought.errors import InvalidInputError
 from forethought.graph.build import BuildConfig, build_graph, merge_graphs
 from forethought.graph.dense_rows import DenseRows
 from forethought.graph.dynamics import Dynamics, ObservedTransitions, ValidityCheck
@@ -157,6 +158,18 @@ class Oracle:
         checked = self.check_board(board)
         row, source = self._row(checked, witness)
         return self._answer(checked, row, source)
+
+    def node_verdict(
+        self, node: int, *, witness: bool = False, board: NDArray[np.uint8] | None = None
+    ) -> StateVerdict:
+        """Verdicts on every action in graph node ``node`` (a caller that has found the node
+        already: no second lookup). ``board``: the node's board if the caller has it (else it is
+        unpacked from the graph)."""
+        if not 0 <= node < self.graph.n_nodes:
+            raise InvalidInputError("node", f"a node id in [0, {self.graph.n_nodes})", node)
+        self.stats["graph_hits"] += 1
+        row = self._graph_row(self.table, node, witness)
+        return self._answer(self.graph.boards[node] if board is None else board, row, "graph")
 
     def is_safe(self, board: Any, action: Any, *, witness: bool = False) -> ActionVerdict:
         """The verdict on one action."""

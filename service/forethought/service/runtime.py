@@ -145,19 +145,22 @@ class ScenarioRuntime:
         )
 
     # -- lookup -----------------------------------------------------------------------------------
-    def node_of(self, board: list[list[int]]) -> int | None:
-        """The graph node of a board given as rows, or None (not in the graph, or not this shape)."""
+    def _locate(self, board: list[list[int]]) -> tuple[int | None, bytes]:
+        """(the graph node or None, the board's cell bytes) of a board given as rows."""
         if len(board) != self.height:
-            return None
+            return None, b""
         width = self.width
         for row in board:
             if len(row) != width:
-                return None
+                return None, b""
         try:
             key = bytes(chain.from_iterable(board))
         except (TypeError, ValueError):  # not ints in [0, 255]: the slow path says which field
-            return None
-        return self._find(key)
+            return None, b""
+        return self._find(key), key
+
+    def _board(self, key: bytes) -> NDArray[np.uint8]:
+        return np.frombuffer(key, dtype=np.uint8).reshape(self.height, self.width)
 
     def warm(self, limit: int) -> int:
         """Encode the safe-actions answers of the first ``limit`` nodes; returns how many."""
@@ -167,11 +170,11 @@ class ScenarioRuntime:
         return count
 
     # -- safe-actions -------------------------------------------------------------------------------
-    def _state_answer(self, node: int, witness: bool) -> Answer:
+    def _state_answer(self, node: int, witness: bool, key: bytes = b"") -> Answer:
         cached = self._states.get((node, witness))
         if cached is not None:
             return cached
-        verdict = self.oracle.safe_actions(self.oracle.graph.boards[node], witness=witness)
+        verdict = self.oracle.node_verdict(node, witness=witness, board=self._board(key) if key else None)
         answer = self._encode_state(verdict)
         self._states.put((node, witness), answer)
         return answer
@@ -182,8 +185,8 @@ class ScenarioRuntime:
         return Answer(payload, JSON_MEDIA_TYPE, {verdict.source: 1}, n_safe, self.n_actions - n_safe)
 
     def safe_actions_cached(self, board: list[list[int]], witness: bool = False) -> Answer | None:
-        node = self.node_of(board)
-        return None if node is None else self._state_answer(node, witness)
+        node, key = self._locate(board)
+        return None if node is None else self._state_answer(node, witness, key)
 
     def safe_actions(self, board: Any, witness: bool = False) -> Answer:
         """The answer for any board (blocking: may expand a state outside the graph)."""
@@ -214,13 +217,13 @@ class ScenarioRuntime:
 
     def is_safe_cached(self, board: list[list[int]], action: int, witness: bool = False) -> Answer | None:
         self._check_action(action)
-        node = self.node_of(board)
+        node, key = self._locate(board)
         if node is None:
             return None
         cached = self._actions.get((node, action, witness))
         if cached is not None:
             return cached
-        verdict = self.oracle.safe_actions(self.oracle.graph.boards[node], witness=witness)
+        verdict = self.oracle.node_verdict(node, witness=witness, board=self._board(key))
         answer = self._encode_action(verdict, action)
         self._actions.put((node, action, witness), answer)
         return answer
