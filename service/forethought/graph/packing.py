@@ -13,8 +13,10 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numba
@@ -38,11 +40,13 @@ class BoardCodec:
         bits = max(1, int(np.ceil(np.log2(max(2, n_values)))))
         return cls(tuple(int(d) for d in shape), min(bits, 8))
 
-    @property
+    # Cached: pack and unpack read them on every call, and a single-board query is a few
+    # microseconds of work (np.prod alone cost more than the unpacking it sized).
+    @cached_property
     def n_cells(self) -> int:
-        return int(np.prod(self.shape, dtype=np.int64))
+        return math.prod(self.shape)
 
-    @property
+    @cached_property
     def n_words(self) -> int:
         """uint64 words per packed board."""
         return max(1, -(-self.n_cells * self.bits // 64))
