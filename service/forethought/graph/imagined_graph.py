@@ -274,8 +274,11 @@ class ImaginedGraph:
             if not isinstance(meta, dict) or meta.get("format") != _FOLDER_FORMAT:
                 raise ArtifactFormatError(f"{folder}: expected format {_FOLDER_FORMAT!r}")
             mode = cast(Any, "r" if mmap else None)
+            # Plain ndarray views of the maps (the same pages, nothing copied): indexing an
+            # np.memmap runs Python-level __getitem__ and __array_finalize__ on every access, 17
+            # times per single query, which cost a large graph ~40 µs a query over a small one.
             arrays = {
-                name: np.load(folder / f"{name}.npy", mmap_mode=mode, allow_pickle=False)
+                name: np.load(folder / f"{name}.npy", mmap_mode=mode, allow_pickle=False).view(np.ndarray)
                 for name in ("boards", "index", *_NODE_NAMES, *_EDGE_NAMES)
             }
             codec = BoardCodec.from_json(meta["codec"])
