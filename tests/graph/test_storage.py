@@ -23,8 +23,10 @@ def level2() -> ImaginedGraph:
 def test_folder_round_trip_is_memory_mapped(tmp_path: Path, level2: ImaginedGraph) -> None:
     folder = level2.save(tmp_path / "g")
     opened = ImaginedGraph.open(folder)
-    assert isinstance(opened.successors, np.memmap) and isinstance(opened.boards.packed, np.memmap)
-    assert not opened.successors.flags.writeable
+    # plain ndarray views over the maps (the same pages, nothing copied, read-only)
+    for array in (opened.successors, opened.boards.packed, opened.edge_flags):
+        assert type(array) is np.ndarray and isinstance(array.base, np.memmap)
+        assert not array.flags.writeable
     assert opened.digest() == level2.digest()
     assert opened.summary() == level2.summary()
     for node in (0, 17, level2.n_nodes - 1):
