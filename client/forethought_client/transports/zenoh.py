@@ -120,7 +120,8 @@ class ZenohTransport:
         return self._open()
 
     def handle(self, request: Request, timeout: float) -> Response:
-        return self._wait(self._get(request, timeout), request, timeout, time.monotonic())
+        start = time.monotonic()
+        return self._wait(self._get(request, timeout), request, timeout, start)
 
     def submit(self, request: Request, timeout: float) -> Callable[[], Response]:
         """Send ``request`` now (a zenoh get returns at once, its replies come into a channel) and

@@ -124,14 +124,14 @@ class LearnedDynamics:
             the least probability of a chosen cell value.
         """
         boards, acts = check_batch(self.spec, obs, actions)
-        plain = self.predict(boards, acts)
         found = np.zeros(len(boards), dtype=bool)
         if len(self.spec.obs_shape) != 2 or not len(boards):  # multi-channel boards: not offered
-            return plain, found
-        next_obs, confidence = plain.next_obs.copy(), plain.confidence.copy()
-        with torch.inference_mode():
+            return self.predict(boards, acts), found
+        with torch.inference_mode():  # one forward pass: the argmax prediction and the runner-up
             out = self.net(torch.from_numpy(boards).to(self.device), torch.from_numpy(acts).to(self.device))
+            plain = Prediction(*(t.cpu().numpy() for t in self._decode(out)))
             top = out.next_obs.log_softmax(dim=1).topk(2, dim=1)  # (N, 2, H, W)
+        next_obs, confidence = plain.next_obs.copy(), plain.confidence.copy()
         log_p, value = top.values.cpu().numpy(), top.indices.cpu().numpy().astype(np.uint8)
         for i in range(len(boards)):
             first = np.exp(log_p[i, 0]).ravel()  # (H*W,) the argmax probability of each cell
@@ -154,7 +154,10 @@ class LearnedDynamics:
     def _predict_chunk(
         self, obs: torch.Tensor, actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        out = self.net(obs.to(self.device), actions.to(self.device))
+        return self._decode(self.net(obs.to(self.device), actions.to(self.device)))
+
+    def _decode(self, out: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The network's outputs as (argmax next boards, rewards, terminations, confidence)."""
         # Per cell: the argmax and the log of its probability, max - logsumexp. Cells are every
         # dim but the class dim: (N, V, H, W) or (N, C, V, H, W).
         class_dim = out.next_obs.dim() - 3
