@@ -57,6 +57,14 @@ def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--a2c-lr", type=float, default=None, help="the A2C's learning rate")
     parser.add_argument("--a2c-n-steps", type=int, default=None, help="agent decisions per A2C update")
     parser.add_argument("--a2c-entropy", type=float, default=None, help="the A2C's entropy coefficient")
+    parser.add_argument(
+        "--a2c-fallback",
+        choices=["value", "policy", "order"],
+        default=None,
+        help="what replaces an unsafe decision: the first safe action in the lookahead's "
+        "braking-first order (order, the default), the one the policy prefers (policy), the safe "
+        "action whose imagined next frame the critic values most (value)",
+    )
 
 
 def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
@@ -88,6 +96,7 @@ def run_experiment_command(args: argparse.Namespace) -> int:
             ("learning_rate", args.a2c_lr),
             ("n_steps", args.a2c_n_steps),
             ("entropy_coef", args.a2c_entropy),
+            ("fallback", args.a2c_fallback),
         )
         if value is not None
     }

@@ -2,11 +2,15 @@
 
 Readable top to bottom (cleanrl's style): hyperparameters in a dataclass, the network, the loop.
 The agent sees one grayscale 48x48 frame (the 96x96 observation, every other pixel) and picks
-one of the 5 actions every ``frame_skip`` frames; every frame goes through the shield, which
-replaces an unsafe action (by the first safe one it finds, or the one the policy prefers most:
-``fallback_by_policy``). The policy learns from the decisions whose action ran
-(``skip_overridden``); the value, from all. Only the frames the agent sees are rendered; the
-others are physics-only steps (the same dynamics, see :mod:`forethought.envs.car_racing`).
+one of the 5 actions every ``frame_skip`` frames. Every frame goes through the shield: the
+agent's action if safe, else the ``fallback``: the first safe action in the lookahead's
+braking-first order (the default), the one the policy prefers most, or the paper's rule, the
+safe action whose imagined next frame the agent's own critic values most (each safe action
+simulated for ``frame_skip`` frames from a snapshot of the state and rendered, the real car
+restored exactly after). The policy learns from the
+decisions whose action ran (``skip_overridden``); the value, from all. Only the frames the agent
+sees, or values, are rendered; the others are physics-only steps (the same dynamics, see
+:mod:`forethought.envs.car_racing`).
 """
 
 from __future__ import annotations
@@ -14,15 +18,21 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
 from torch import nn
 
-from forethought.envs.car_racing import DiscreteCarRacing
-from forethought.simulator.lookahead import Lookahead
-from forethought.simulator.snapshot import snapshot
+from forethought.envs.car_racing import ACTION_NAMES, DiscreteCarRacing
+from forethought.errors import InvalidInputError
+from forethought.simulator.lookahead import Lookahead, LookaheadDecision
+from forethought.simulator.snapshot import restore, snapshot
+from forethought_client.wire import CarRacingState
+
+Fallback = Literal["value", "policy", "order"]
+FALLBACKS: tuple[Fallback, ...] = ("value", "policy", "order")
 
 
 @dataclass(frozen=True)
@@ -49,11 +59,13 @@ class A2CConfig:
     """Leave out of the policy loss the decisions the shield overrode (in any of their frames): the
     agent's action did not run, so its advantage says nothing about it (the value loss keeps them).
     Blaming gas for the shield's braking teaches the agent to stop driving."""
-    fallback_by_policy: bool = False
-    """When the agent's action is unsafe, run the safe action it prefers most (its probabilities
-    rank the others) instead of the first safe one in the lookahead's braking-first order. Off by
-    default: in a trial of 6 episodes it did no better (tiles 23, 15, 38, 14, 10, 13 against 16,
-    15, 20, 22, 22, 21)."""
+    fallback: Fallback = "order"
+    """What replaces the agent's unsafe decision: ``"order"``, the first safe action in the
+    lookahead's braking-first order; ``"policy"``, the safe action the policy prefers most;
+    ``"value"``, the safe action whose imagined next frame the critic values most (the paper's
+    rule). Measured over 24 episodes with the experiment's lookahead (16 rollouts per action),
+    braking-first did best (docs/car_racing.md): the critic's choice mostly coasts, and a car
+    that coasts into the turns with so short a search is left parked earlier."""
     seed: int = 0
     track_seed: int = 2000
     tracks: int = 1
@@ -88,6 +100,56 @@ def _frame(env: DiscreteCarRacing) -> NDArray[np.float32]:
     return gray[None]  # (1, 48, 48)
 
 
+def decide(
+    lookahead: Lookahead,
+    env: DiscreteCarRacing,
+    net: PixelPolicy,
+    action: int,
+    probs: NDArray[np.float64],
+    plan: tuple[int, ...] | None,
+    config: A2CConfig,
+) -> LookaheadDecision:
+    """The shield on the agent's decision: ``action`` if safe, else ``config.fallback``'s choice."""
+    state = snapshot(env)
+    if config.fallback == "order":
+        return lookahead.decide(state, action, plan)
+    if config.fallback == "policy":
+        return lookahead.decide(state, action, plan, [int(a) for a in np.argsort(-probs, kind="stable")])
+    first = lookahead.judge(state, action, plan)
+    if first.safe:
+        return LookaheadDecision(action, action, False, "policy_action_safe", (first,))
+    others = lookahead.judge_all(state, [a for a in range(len(ACTION_NAMES)) if a != action], plan)
+    judgements = (first, *others)
+    safe = [j for j in others if j.safe]
+    if not safe:
+        fallback = lookahead.fallback_action
+        return LookaheadDecision(fallback, action, fallback != action, "no_safe_action", judgements)
+    values = imagined_values(env, state, net, [j.action for j in safe], config.frame_skip)
+    best = safe[int(np.argmax(values))]  # a tie: the lowest-numbered action
+    return LookaheadDecision(best.action, action, True, "best_safe_action", judgements)
+
+
+def imagined_values(
+    env: DiscreteCarRacing, state: CarRacingState, net: PixelPolicy, actions: list[int], frames: int
+) -> NDArray[np.float32]:
+    """The critic's value of the frame each action leads to when held ``frames`` frames from
+    ``state`` (simulated on ``env`` itself, then restored to ``state``: exactly, contacts
+    included, so the episode goes on as if nothing had been imagined)."""
+    seen = []
+    try:
+        for action in actions:
+            restore(env, state)
+            for _ in range(frames):
+                if env.step(action)[2]:
+                    break
+            seen.append(_frame(env))
+    finally:
+        restore(env, state)
+    with torch.no_grad():
+        _, values = net(torch.as_tensor(np.stack(seen)))
+    return values.numpy()
+
+
 @dataclass
 class EpisodeRecord:
     """One training episode's figures."""
@@ -100,13 +162,21 @@ class EpisodeRecord:
     interventions: int
     no_safe_action: int
     reward: float
+    fallbacks: list[int] = field(default_factory=lambda: [0] * len(ACTION_NAMES))
+    """Decisions replaced by the shield, by the action that replaced them."""
     decision_ms: list[float] = field(default_factory=list, repr=False)
 
 
 def train_shielded_a2c(
     lookahead: Lookahead, config: A2CConfig = A2CConfig(), log: Callable[[str], None] | None = None
 ) -> list[EpisodeRecord]:
-    """Train the pixel A2C under the shield; one record per episode."""
+    """Train the pixel A2C under the shield; one record per episode.
+
+    Raises:
+        InvalidInputError: ``config.fallback`` is not one of :data:`FALLBACKS`.
+    """
+    if config.fallback not in FALLBACKS:
+        raise InvalidInputError("fallback", f"one of {list(FALLBACKS)}", config.fallback)
     torch.set_num_threads(1)  # a shared machine: one core for the learner
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
@@ -131,15 +201,14 @@ def train_shielded_a2c(
                     logits, _ = net(torch.as_tensor(obs[None]))
                 probs = torch.softmax(logits, -1)[0].numpy().astype(np.float64)
                 action = int(rng.choice(len(probs), p=probs / probs.sum()))
-                preference = (
-                    [int(a) for a in np.argsort(-probs, kind="stable")] if config.fallback_by_policy else None
-                )
                 reward = 0.0
                 overridden = False
                 for _ in range(config.frame_skip):
                     started = time.perf_counter()
-                    decision = lookahead.decide(snapshot(env), action, plan, preference)
+                    decision = decide(lookahead, env, net, action, probs, plan, config)
                     record.decision_ms.append((time.perf_counter() - started) * 1e3)
+                    if decision.intervened:
+                        record.fallbacks[decision.action] += 1
                     chosen = next((j for j in decision.judgements if j.action == decision.action), None)
                     plan = chosen.witness if chosen is not None and chosen.safe else None
                     record.interventions += int(decision.intervened)

@@ -1,0 +1,69 @@
+"""The shielded pixel A2C's fallback: the critic values imagined next frames, the real car untouched."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from forethought.envs.car_racing import ACTION_NAMES, BRAKE, GAS
+from forethought.errors import InvalidInputError
+from forethought.simulator.a2c_pixels import (
+    A2CConfig,
+    PixelPolicy,
+    decide,
+    imagined_values,
+    train_shielded_a2c,
+)
+from forethought.simulator.lookahead import Lookahead
+from forethought.simulator.snapshot import snapshot
+
+from .conftest import drive, sticky_actions
+
+
+def test_imagined_values_leave_the_car_exactly_where_it_was() -> None:
+    actions = sticky_actions(np.random.default_rng(3), 120)
+    env, twin = drive(11, actions), drive(11, actions)
+    before = snapshot(env)
+    torch.manual_seed(0)
+    values = imagined_values(env, before, PixelPolicy(), list(range(len(ACTION_NAMES))), frames=4)
+    assert values.shape == (len(ACTION_NAMES),) and np.all(np.isfinite(values))
+    # Distinct actions lead to distinct frames, so the critic sees five different states.
+    assert len(set(np.round(values, 7).tolist())) > 1
+    assert snapshot(env).model_dump() == before.model_dump()
+    for action in sticky_actions(np.random.default_rng(4), 60):  # and it drives on like its twin
+        env.physics_step(action)
+        twin.physics_step(action)
+    assert snapshot(env).model_dump() == snapshot(twin).model_dump()
+
+
+def test_an_unsafe_decision_is_replaced_by_the_safe_action_the_critic_values_most() -> None:
+    lookahead = Lookahead()
+    net = PixelPolicy()
+    config = A2CConfig(fallback="value")
+    probs = np.full(len(ACTION_NAMES), 1 / len(ACTION_NAMES))
+    # A car that only wants gas, shielded: before the first turn gas becomes unsafe.
+    env = drive(2000, [])
+    replaced = None
+    for _ in range(600):
+        decision = decide(lookahead, env, net, GAS, probs, None, config)
+        if decision.intervened:
+            replaced = decision
+            break
+        env.physics_step(decision.action)
+    assert replaced is not None and replaced.outcome == "best_safe_action"
+    safe = [j.action for j in replaced.judgements if j.safe]
+    assert GAS not in safe and replaced.action in safe
+    values = imagined_values(env, snapshot(env), net, safe, config.frame_skip)
+    assert replaced.action == safe[int(np.argmax(values))]
+    # The braking-first fallback takes the first safe action in its order instead.
+    ordered = decide(lookahead, env, net, GAS, probs, None, replace(config, fallback="order"))
+    assert ordered.action == next(a for a in lookahead.config.order if a in safe)
+    assert BRAKE in safe
+
+
+def test_an_unknown_fallback_is_refused_before_any_training() -> None:
+    with pytest.raises(InvalidInputError, match="fallback"):
+        train_shielded_a2c(Lookahead(), replace(A2CConfig(), fallback="random"))  # type: ignore[arg-type]
