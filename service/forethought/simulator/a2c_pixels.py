@@ -7,9 +7,9 @@ agent's action if safe, else the ``fallback``: the first safe action in the look
 braking-first order (the default), the one the policy prefers most, or the paper's rule, the
 safe action whose imagined next frame the agent's own critic values most (each safe action
 simulated for ``frame_skip`` frames from a snapshot of the state and rendered, the real car
-restored exactly after). The policy learns from the
-decisions whose action ran (``skip_overridden``); the value, from all. Only the frames the agent
-sees, or values, are rendered; the others are physics-only steps (the same dynamics, see
+restored exactly after). The policy learns from the decisions whose action ran
+(``skip_overridden``); the value, from all. Only the frames the agent sees, or values, are
+rendered; the others are physics-only steps (the same dynamics, see
 :mod:`forethought.envs.car_racing`).
 """
 
@@ -163,7 +163,7 @@ class EpisodeRecord:
     no_safe_action: int
     reward: float
     fallbacks: list[int] = field(default_factory=lambda: [0] * len(ACTION_NAMES))
-    """Decisions replaced by the shield, by the action that replaced them."""
+    """Frames whose action the shield replaced, counted by the action that replaced it."""
     decision_ms: list[float] = field(default_factory=list, repr=False)
 
 
