@@ -6,12 +6,16 @@ zenoh is an optional dependency (``pip install 'forethought-client[zenoh]'``), i
 The session it opens is loopback-friendly and explicit: no multicast or gossip scouting, no
 listening socket, only the ``connect`` endpoints, retried every 0.1 s to 1 s while the service is
 away, so a service that comes back is found again without a restart.
+
+Unless ``ZENOH_RUNTIME`` is set, the process's zenoh runtimes are folded into one worker thread
+(:data:`COMPACT_RUNTIME`, see :func:`prefer_compact_runtime`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import os
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
@@ -25,10 +29,31 @@ from forethought_client.errors import (
 from forethought_client.transports.base import Request, Response
 from forethought_client.wire import JSON_MEDIA_TYPE, KEY_PREFIX, PROBLEM_MEDIA_TYPE, key_expr
 
-__all__ = ["ZenohTransport", "session_config"]
+__all__ = ["COMPACT_RUNTIME", "ZenohTransport", "prefer_compact_runtime", "session_config"]
+
+#: zenoh's runtimes (application, network, accept, rx, tx) handed over to one worker thread.
+#: zenoh's default gives them threads of their own, so every query hops between threads twice
+#: more on each side (the caller wakes tx, rx wakes the caller); on a small machine those wake-ups
+#: are most of a round trip. Measured on this project's 2-core VM, bare get on loopback:
+#: 230-250 µs -> 140-200 µs; the service's 8-client throughput 4,843 -> 6,066 queries/s.
+COMPACT_RUNTIME = (
+    "(app: (worker_threads: 1), tx: (handover: app), rx: (handover: app), "
+    "acc: (handover: app), net: (handover: app))"
+)
+
+
+def prefer_compact_runtime() -> None:
+    """Use :data:`COMPACT_RUNTIME` for this process unless ``ZENOH_RUNTIME`` is already set.
+
+    zenoh reads ``ZENOH_RUNTIME`` once, when the process's first session opens: called later it
+    changes nothing. Set ``ZENOH_RUNTIME`` yourself (any of zenoh's layouts, e.g. ``(app:
+    (worker_threads: 2))``) to keep zenoh's own threads; the variable always wins.
+    """
+    os.environ.setdefault("ZENOH_RUNTIME", COMPACT_RUNTIME)
 
 
 def _zenoh() -> Any:
+    prefer_compact_runtime()
     try:
         import zenoh
     except ImportError as exc:  # pragma: no cover - depends on the environment

@@ -41,6 +41,7 @@ from forethought.service.operations import Prepared, Reply, prepare
 from forethought.service.problems import problem_bytes, problem_for
 from forethought.service.registry import ScenarioRegistry
 from forethought.service.settings import ServiceSettings
+from forethought_client.transports.zenoh import prefer_compact_runtime
 from forethought_client.wire import (
     JSON_MEDIA_TYPE,
     MASKS_MEDIA_TYPE,
@@ -68,7 +69,11 @@ def session_config(
     connect: list[str],
     config_file: str | None = None,
 ) -> zenoh.Config:
-    """A zenoh configuration with explicit endpoints and no scouting (no multicast, no gossip)."""
+    """A zenoh configuration with explicit endpoints and no scouting (no multicast, no gossip).
+
+    The process's zenoh runtime is the client's compact one unless ``ZENOH_RUNTIME`` says otherwise
+    (:func:`~forethought_client.transports.zenoh.prefer_compact_runtime`)."""
+    prefer_compact_runtime()
     config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("listen/endpoints", json.dumps(listen if mode in ("peer", "router") else []))
