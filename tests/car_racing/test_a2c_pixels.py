@@ -67,3 +67,42 @@ def test_an_unsafe_decision_is_replaced_by_the_safe_action_the_critic_values_mos
 def test_an_unknown_fallback_is_refused_before_any_training() -> None:
     with pytest.raises(InvalidInputError, match="fallback"):
         train_shielded_a2c(Lookahead(), replace(A2CConfig(), fallback="random"))  # type: ignore[arg-type]
+
+
+def test_the_masked_policy_samples_only_actions_safe_at_its_decision(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import forethought.simulator.a2c_pixels as a2c_pixels
+
+    class GasLover(PixelPolicy):  # a policy that wants gas, so the mask has something to refuse
+        def __init__(self) -> None:
+            super().__init__()
+            with torch.no_grad():
+                self.policy.bias[GAS] += 6.0
+
+    stepped: list[int] = []
+
+    class Recorded(a2c_pixels.DiscreteCarRacing):  # type: ignore[name-defined,misc]
+        def step(self, action: int | None):  # type: ignore[no-untyped-def]
+            if action is not None:  # reset steps with None
+                stepped.append(int(action))
+            return super().step(action)
+
+    masks: list[tuple[int, tuple[bool, ...]]] = []  # (frames stepped before, safe mask)
+
+    class Recording(Lookahead):
+        def judge_all(self, state, actions=range(len(ACTION_NAMES)), plan=None):  # type: ignore[no-untyped-def]
+            judged = super().judge_all(state, actions, plan)
+            if len(judged) == len(ACTION_NAMES):
+                masks.append((len(stepped), tuple(j.safe for j in judged)))
+            return judged
+
+    monkeypatch.setattr(a2c_pixels, "PixelPolicy", GasLover)
+    monkeypatch.setattr(a2c_pixels, "DiscreteCarRacing", Recorded)
+    config = A2CConfig(episodes=1, episode_frames=700, mask_policy=True, learning_rate=0.0)
+    (record,) = train_shielded_a2c(Recording(), config)
+    assert record.off_track_frames == 0 and masks
+    for before, safe in masks:
+        if any(safe):
+            assert safe[stepped[before]], (before, safe, stepped[before])  # the decision's own frame
+    assert any(safe[GAS] is False and any(safe) for _, safe in masks)  # gas was refused at least once

@@ -65,6 +65,12 @@ def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
         "braking-first order (order, the default), the one the policy prefers (policy), the safe "
         "action whose imagined next frame the critic values most (value)",
     )
+    parser.add_argument(
+        "--a2c-mask",
+        action="store_true",
+        help="judge all five actions at each decision and sample among the safe ones only "
+        "(the unsafe masked out of the policy, as MaskablePPO does)",
+    )
 
 
 def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
@@ -90,13 +96,14 @@ def run_experiment_command(args: argparse.Namespace) -> int:
     from forethought.simulator.experiment import STICKY, UNIFORM, plot, run_experiment
 
     sticky, uniform = replace(STICKY, episodes=args.episodes), replace(UNIFORM, episodes=args.episodes)
-    overrides = {
+    overrides: dict[str, Any] = {
         name: value
         for name, value in (
             ("learning_rate", args.a2c_lr),
             ("n_steps", args.a2c_n_steps),
             ("entropy_coef", args.a2c_entropy),
             ("fallback", args.a2c_fallback),
+            ("mask_policy", True if args.a2c_mask else None),
         )
         if value is not None
     }

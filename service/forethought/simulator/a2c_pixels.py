@@ -7,9 +7,10 @@ agent's action if safe, else the ``fallback``: the first safe action in the look
 braking-first order (the default), the one the policy prefers most, or the paper's rule, the
 safe action whose imagined next frame the agent's own critic values most (each safe action
 simulated for ``frame_skip`` frames from a snapshot of the state and rendered, the real car
-restored exactly after). The policy learns from the decisions whose action ran
-(``skip_overridden``); the value, from all. Only the frames the agent sees, or values, are
-rendered; the others are physics-only steps (the same dynamics, see
+restored exactly after). With ``mask_policy`` the policy instead samples among the actions safe
+at its decision (all five judged), as MaskablePPO does with action masks. The policy learns from
+the decisions whose action ran (``skip_overridden``); the value, from all. Only the frames the
+agent sees, or values, are rendered; the others are physics-only steps (the same dynamics, see
 :mod:`forethought.envs.car_racing`).
 """
 
@@ -27,9 +28,11 @@ from torch import nn
 
 from forethought.envs.car_racing import ACTION_NAMES, DiscreteCarRacing
 from forethought.errors import InvalidInputError
-from forethought.simulator.lookahead import Lookahead, LookaheadDecision
+from forethought.simulator.lookahead import Judgement, Lookahead, LookaheadDecision
 from forethought.simulator.snapshot import restore, snapshot
 from forethought_client.wire import CarRacingState
+
+_MASKED = -1e8  # the logit of a masked action: probability 0, finite (no NaN in the entropy)
 
 Fallback = Literal["value", "policy", "order"]
 FALLBACKS: tuple[Fallback, ...] = ("value", "policy", "order")
@@ -66,6 +69,13 @@ class A2CConfig:
     rule). Measured over 24 episodes with the experiment's lookahead (16 rollouts per action),
     braking-first did best (docs/car_racing.md): the critic's choice mostly coasts, and a car
     that coasts into the turns with so short a search is left parked earlier."""
+    mask_policy: bool = False
+    """Judge all five actions at each decision and let the policy sample among the safe ones only
+    (the unsafe masked out of its softmax, in acting and in the loss, as MaskablePPO does): the
+    action that runs is the policy's own, and the refused probability is spread over the safe
+    actions in the policy's proportions instead of landing on one fallback. The held frames after
+    the first are shielded as ``fallback`` says; a decision with no safe action brakes and is left
+    out of the policy loss."""
     seed: int = 0
     track_seed: int = 2000
     tracks: int = 1
@@ -196,16 +206,35 @@ def train_shielded_a2c(
         while not done:
             batch_obs, batch_actions, batch_rewards, batch_dones = [], [], [], []
             batch_kept: list[bool] = []
+            batch_allowed: list[NDArray[np.bool_]] = []  # the actions the policy could pick
             for _ in range(config.n_steps):
                 with torch.no_grad():
                     logits, _ = net(torch.as_tensor(obs[None]))
+                started = time.perf_counter()
+                judged: tuple[Judgement, ...] = ()
+                allowed = np.ones(len(ACTION_NAMES), dtype=bool)  # where the policy may pick
+                if config.mask_policy:
+                    judged = tuple(lookahead.judge_all(snapshot(env), range(len(ACTION_NAMES)), plan))
+                    safe_now = np.array([j.safe for j in judged])
+                    if safe_now.any():
+                        allowed = safe_now
+                        logits = logits.masked_fill(torch.as_tensor(~allowed)[None], _MASKED)
                 probs = torch.softmax(logits, -1)[0].numpy().astype(np.float64)
                 action = int(rng.choice(len(probs), p=probs / probs.sum()))
+                masked: LookaheadDecision | None = None  # the decision's own frame, when judged
+                if judged and any(j.safe for j in judged):  # sampled among the safe: it runs
+                    masked = LookaheadDecision(action, action, False, "policy_action_safe", judged)
+                elif judged:
+                    brake = lookahead.fallback_action
+                    masked = LookaheadDecision(brake, action, brake != action, "no_safe_action", judged)
                 reward = 0.0
-                overridden = False
+                overridden = masked is not None and masked.outcome == "no_safe_action"
                 for _ in range(config.frame_skip):
-                    started = time.perf_counter()
-                    decision = decide(lookahead, env, net, action, probs, plan, config)
+                    if masked is not None:  # the decision's own frame: judged above
+                        decision, masked = masked, None
+                    else:
+                        started = time.perf_counter()
+                        decision = decide(lookahead, env, net, action, probs, plan, config)
                     record.decision_ms.append((time.perf_counter() - started) * 1e3)
                     if decision.intervened:
                         record.fallbacks[decision.action] += 1
@@ -224,6 +253,7 @@ def train_shielded_a2c(
                         break
                 record.reward += reward
                 batch_obs.append(obs)
+                batch_allowed.append(allowed)
                 batch_actions.append(action)
                 batch_rewards.append(reward * config.reward_scale)
                 batch_dones.append(done)
@@ -241,6 +271,8 @@ def train_shielded_a2c(
                 returns.append(running)
             returns.reverse()
             logits, values = net(torch.as_tensor(np.stack(batch_obs)))  # (T, A), (T,)
+            if config.mask_policy:  # the distribution the actions were sampled from
+                logits = logits.masked_fill(torch.as_tensor(~np.stack(batch_allowed)), _MASKED)
             dist = torch.distributions.Categorical(logits=logits)
             actions_t = torch.as_tensor(batch_actions)
             advantages = torch.as_tensor(returns, dtype=torch.float32) - values  # (T,)
