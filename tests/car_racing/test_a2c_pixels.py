@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -17,10 +18,13 @@ from forethought.simulator.a2c_pixels import (
     imagined_values,
     train_shielded_a2c,
 )
-from forethought.simulator.lookahead import Lookahead
+from forethought.simulator.lookahead import Judgement, Lookahead
 from forethought.simulator.snapshot import snapshot
+from forethought_client.wire import CarRacingState
 
 from .conftest import drive, sticky_actions
+
+ALL_ACTIONS = tuple(range(len(ACTION_NAMES)))
 
 
 def test_imagined_values_leave_the_car_exactly_where_it_was() -> None:
@@ -91,7 +95,12 @@ def test_the_masked_policy_samples_only_actions_safe_at_its_decision(
     masks: list[tuple[int, tuple[bool, ...]]] = []  # (frames stepped before, safe mask)
 
     class Recording(Lookahead):
-        def judge_all(self, state, actions=range(len(ACTION_NAMES)), plan=None):  # type: ignore[no-untyped-def]
+        def judge_all(
+            self,
+            state: CarRacingState,
+            actions: Iterable[int] = ALL_ACTIONS,
+            plan: Sequence[int] | None = None,
+        ) -> list[Judgement]:
             judged = super().judge_all(state, actions, plan)
             if len(judged) == len(ACTION_NAMES):
                 masks.append((len(stepped), tuple(j.safe for j in judged)))
