@@ -8,10 +8,15 @@ a shared 2-core machine must not depend on timings, so this one checks the figur
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
+import time
 
 import numpy as np
+import pytest
 
-from forethought.bench.client import LocalService, bench_latency, bench_vector
+from forethought.bench.client import LocalService, _parse_pin, bench_latency, bench_vector, pin_threads
 from forethought.envs import make_world
 
 CANDIDATES = {
@@ -38,3 +43,30 @@ def test_latency_bench_reports_every_candidate(service: LocalService) -> None:
 def test_vector_bench_steps_with_and_without_the_shield(service: LocalService) -> None:
     report = bench_vector(service.url, service.endpoint, "sokoban-0", envs=8, steps=50)
     assert report["unshielded"] > 0 and report["shielded http"] > 0 and report["shielded zenoh"] > 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="CPU affinity through /proc")
+def test_pin_threads_pins_every_thread_of_a_process() -> None:
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("needs two CPUs")
+    cpu = min(os.sched_getaffinity(0))
+    code = "import threading, time; threading.Thread(target=time.sleep, args=(30,)).start(); time.sleep(30)"
+    child = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        deadline = time.monotonic() + 10
+        while len(os.listdir(f"/proc/{child.pid}/task")) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        pin_threads(child.pid, {cpu})
+        tasks = os.listdir(f"/proc/{child.pid}/task")
+        assert len(tasks) >= 2
+        assert all(os.sched_getaffinity(int(tid)) == {cpu} for tid in tasks)
+    finally:
+        child.kill()
+        child.wait()
+
+
+def test_pin_refuses_what_is_not_two_usable_cpus() -> None:
+    assert _parse_pin(None) is None
+    for bad in ("1", "0,0", "a,b", "0,100000"):
+        with pytest.raises(SystemExit, match="--pin"):
+            _parse_pin(bad)

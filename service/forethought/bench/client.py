@@ -352,6 +352,13 @@ def add_client_bench_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--queries", type=int, default=2000, help="queries per latency candidate")
     group.add_argument("--envs", type=int, default=8, help="copies in the vector environment")
     group.add_argument("--vector-steps", type=int, default=500, help="vector steps per run")
+    group.add_argument(
+        "--pin",
+        default=None,
+        metavar="SERVICE_CPU,CLIENT_CPU",
+        help="pin every thread of the service it starts to one CPU and every thread of the bench to "
+        "another (Linux), e.g. 1,0: each side's thread hand-offs then stay on one CPU",
+    )
 
 
 def run_client_bench(args: argparse.Namespace, log: Callable[[str], None]) -> dict[str, Any]:
@@ -360,11 +367,18 @@ def run_client_bench(args: argparse.Namespace, log: Callable[[str], None]) -> di
     scenario = getattr(args, "scenario", None) or "sokoban-0"
     if scenario not in SCENARIO_WORLDS:
         raise SystemExit(f"bench client: scenario must be one of {sorted(SCENARIO_WORLDS)}, got {scenario!r}")
+    pinned = _parse_pin(getattr(args, "pin", None))
     service = None
     if args.url is None or args.connect is None:
         service = LocalService()
         log(f"starting the service (HTTP {service.url}, zenoh {service.endpoint}); logs in {service.folder}")
         service.start()
+    if pinned is not None:
+        if service is None or service.process is None:
+            raise SystemExit("bench client: --pin needs the service the bench starts (no --url/--connect)")
+        pin_threads(service.process.pid, {pinned[0]})
+        pin_threads(os.getpid(), {pinned[1]})  # before any client opens: their threads inherit it
+        log(f"pinned: the service's threads on CPU {pinned[0]}, the bench's on CPU {pinned[1]}")
     url = args.url or service.url  # type: ignore[union-attr]
     endpoint = args.connect or service.endpoint  # type: ignore[union-attr]
     try:
@@ -389,13 +403,49 @@ def run_client_bench(args: argparse.Namespace, log: Callable[[str], None]) -> di
         checks[f"{query}: client zenoh p50 < client http p50"] = (
             table["client zenoh"]["p50_us"] < table["client http"]["p50_us"]
         )
-    report = {"scenario": scenario, "latency": latency, "vector": vector, "checks": checks}
+    report = {
+        "scenario": scenario,
+        "pinned": None if pinned is None else {"service_cpu": pinned[0], "client_cpu": pinned[1]},
+        "latency": latency,
+        "vector": vector,
+        "checks": checks,
+    }
     report["table"] = format_table(report)
     return report
 
 
+def _parse_pin(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        service_cpu, client_cpu = (int(part) for part in text.split(","))
+    except ValueError:
+        raise SystemExit(f"bench client: --pin takes SERVICE_CPU,CLIENT_CPU (1,0), not {text!r}") from None
+    usable = os.sched_getaffinity(0)
+    if service_cpu == client_cpu or not {service_cpu, client_cpu} <= usable:
+        raise SystemExit(
+            f"bench client: --pin needs two different CPUs among {sorted(usable)}; got {text!r}"
+        )
+    return service_cpu, client_cpu
+
+
+def pin_threads(pid: int, cpus: set[int]) -> None:
+    """Set the CPU affinity of every thread of process ``pid`` (``taskset -a`` in Linux terms).
+
+    A second pass catches a thread started during the first; later threads inherit the affinity
+    of the (pinned) thread that starts them."""
+    for _ in range(2):
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with contextlib.suppress(ProcessLookupError, FileNotFoundError):
+                os.sched_setaffinity(int(tid), cpus)
+
+
 def format_table(report: dict[str, Any]) -> str:
-    lines = [f"forethought bench client (scenario {report['scenario']})", ""]
+    title = f"forethought bench client (scenario {report['scenario']})"
+    if report.get("pinned"):
+        pin = report["pinned"]
+        title += f", service pinned to CPU {pin['service_cpu']}, bench to CPU {pin['client_cpu']}"
+    lines = [title, ""]
     for query, table in report["latency"].items():
         floor = table["raw socket"]["p50_us"]
         lines.append(f"{query}: per-query latency (µs)")
