@@ -373,15 +373,15 @@ def run_client_bench(args: argparse.Namespace, log: Callable[[str], None]) -> di
         service = LocalService()
         log(f"starting the service (HTTP {service.url}, zenoh {service.endpoint}); logs in {service.folder}")
         service.start()
-    if pinned is not None:
-        if service is None or service.process is None:
-            raise SystemExit("bench client: --pin needs the service the bench starts (no --url/--connect)")
-        pin_threads(service.process.pid, {pinned[0]})
-        pin_threads(os.getpid(), {pinned[1]})  # before any client opens: their threads inherit it
-        log(f"pinned: the service's threads on CPU {pinned[0]}, the bench's on CPU {pinned[1]}")
+    elif pinned is not None:
+        raise SystemExit("bench client: --pin pins the service the bench starts; drop --url/--connect")
     url = args.url or service.url  # type: ignore[union-attr]
     endpoint = args.connect or service.endpoint  # type: ignore[union-attr]
     try:
+        if pinned is not None and service is not None and service.process is not None:
+            pin_threads(service.process.pid, {pinned[0]})
+            pin_threads(os.getpid(), {pinned[1]})  # before any client opens: their threads inherit it
+            log(f"pinned: the service's threads on CPU {pinned[0]}, the bench's on CPU {pinned[1]}")
         world, kwargs = SCENARIO_WORLDS[scenario]
         board, _ = make_world(world, **kwargs).reset()
         log(f"latency: {args.queries} queries per candidate")
