@@ -12,6 +12,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -70,3 +71,11 @@ def test_pin_refuses_what_is_not_two_usable_cpus() -> None:
     for bad in ("1", "0,0", "a,b", "0,100000"):
         with pytest.raises(SystemExit, match="--pin"):
             _parse_pin(bad)
+
+
+def test_starting_a_running_local_service_keeps_its_one_process(tmp_path: Path) -> None:
+    with LocalService(tmp_path / "service") as running:
+        first = running.process
+        assert first is not None
+        assert running.start() is running and running.process is first  # no second process
+    assert first.poll() is not None  # and stop() ended the only one

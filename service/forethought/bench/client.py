@@ -101,7 +101,10 @@ class LocalService:
         return f"tcp/127.0.0.1:{self.zenoh_port}"
 
     def start(self, timeout: float = 120.0) -> LocalService:
-        """Start the service and wait until HTTP says it is ready and zenoh answers."""
+        """Start the service and wait until HTTP says it is ready and zenoh answers (a service
+        already running is kept: a second process on the same ports would leave the first orphaned)."""
+        if self.process is not None and self.process.poll() is None:
+            return self
         argv = [sys.executable, "-m", "forethought.cli.main", "serve", "--port", str(self.http_port)]
         argv += ["--zenoh-listen", self.endpoint, "--no-defaults", "--scenarios", str(self.scenario_file)]
         argv += ["--home", str(self.folder / "home")]
