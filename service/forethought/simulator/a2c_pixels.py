@@ -213,16 +213,18 @@ def train_shielded_a2c(
                 started = time.perf_counter()
                 judged: tuple[Judgement, ...] = ()
                 allowed = np.ones(len(ACTION_NAMES), dtype=bool)  # where the policy may pick
+                any_safe = False
                 if config.mask_policy:
                     judged = tuple(lookahead.judge_all(snapshot(env), range(len(ACTION_NAMES)), plan))
                     safe_now = np.array([j.safe for j in judged])
-                    if safe_now.any():
+                    any_safe = bool(safe_now.any())
+                    if any_safe:
                         allowed = safe_now
                         logits = logits.masked_fill(torch.as_tensor(~allowed)[None], _MASKED)
                 probs = torch.softmax(logits, -1)[0].numpy().astype(np.float64)
                 action = int(rng.choice(len(probs), p=probs / probs.sum()))
                 masked: LookaheadDecision | None = None  # the decision's own frame, when judged
-                if judged and any(j.safe for j in judged):  # sampled among the safe: it runs
+                if any_safe:  # sampled among the safe: it runs
                     masked = LookaheadDecision(action, action, False, "policy_action_safe", judged)
                 elif judged:
                     brake = lookahead.fallback_action
