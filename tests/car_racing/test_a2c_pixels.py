@@ -1,9 +1,11 @@
-"""The shielded pixel A2C's fallback: the critic values imagined next frames, the real car untouched."""
+"""The pixel A2C: the shield's fallback (the critic values imagined next frames, the real car
+untouched), the stall rule, and the unshielded control."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +19,7 @@ from forethought.simulator.a2c_pixels import (
     decide,
     imagined_values,
     train_shielded_a2c,
+    train_unshielded_a2c,
 )
 from forethought.simulator.lookahead import Judgement, Lookahead
 from forethought.simulator.snapshot import snapshot
@@ -142,3 +145,32 @@ def test_an_episode_ends_after_stall_frames_without_a_new_tile(monkeypatch: pyte
     (driving,) = train_shielded_a2c(Lookahead(), replace(stalled, episodes=1, episode_frames=200))
     assert driving.frames > 2 * stalled.stall_frames and driving.tiles_visited > 5  # it drove on
     assert driving.off_track_frames == 0
+
+
+def test_the_unshielded_control_is_the_same_learner_leaving_the_track(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    import forethought.simulator.a2c_pixels as a2c_pixels
+    from forethought.simulator.experiment import plot, run_experiment
+
+    # Full gas leaves track 2000 at its first turn (frame 123); shielded, it brakes in time.
+    monkeypatch.setattr(a2c_pixels, "PixelPolicy", _biased(GAS))
+    config = A2CConfig(episodes=1, episode_frames=200, stall_frames=0, learning_rate=0.0)
+    (shielded,) = train_shielded_a2c(Lookahead(), config)
+    (unshielded,) = train_unshielded_a2c(config)
+    assert shielded.off_track_frames == 0 and shielded.interventions > 0 and shielded.decision_ms
+    assert unshielded.off_track_frames > 30 and unshielded.interventions == 0 and not unshielded.decision_ms
+    assert unshielded.tiles_visited >= 15  # the same drive up to the turn
+    with pytest.raises(InvalidInputError, match="mask_policy"):
+        train_unshielded_a2c(replace(config, mask_policy=True))
+
+    # The experiment reports both arms with the same hyperparameters, and plots them.
+    short = replace(config, episode_frames=150)
+    report = run_experiment(Lookahead().config, (), short, log=lambda _: None)
+    assert report["a2c"]["off_track_frames"] == 0 and report["a2c_unshielded"]["off_track_frames"] > 0
+    assert report["a2c"]["config"] == report["a2c_unshielded"]["config"]
+    assert report["a2c_unshielded"]["episodes_off_track"] == 1
+    plot(report, tmp_path / "off_track_frames.png")
+    assert (tmp_path / "off_track_frames.png").stat().st_size > 0
+    alone = run_experiment(Lookahead().config, (), short, lambda _: None, a2c_control=False)
+    assert "a2c" in alone and "a2c_unshielded" not in alone

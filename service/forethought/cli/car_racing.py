@@ -72,6 +72,12 @@ def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
         "action whose imagined next frame the critic values most (value)",
     )
     parser.add_argument(
+        "--no-a2c-control",
+        dest="a2c_control",
+        action="store_false",
+        help="skip the control: the same A2C unshielded (what the learner reaches by itself)",
+    )
+    parser.add_argument(
         "--a2c-mask",
         action="store_true",
         help="judge all five actions at each decision and sample among the safe ones only "
@@ -119,10 +125,17 @@ def run_experiment_command(args: argparse.Namespace) -> int:
         sticky, uniform = replace(sticky, episodes=3, steps=300), replace(uniform, episodes=3, steps=300)
         a2c = A2CConfig(episodes=2, episode_frames=200) if a2c else None
     policies = () if args.only_a2c else (sticky, uniform)
-    report = run_experiment(lookahead_config(args), policies, a2c, log=lambda m: print(m, file=sys.stderr))
+    report = run_experiment(
+        lookahead_config(args),
+        policies,
+        a2c,
+        log=lambda m: print(m, file=sys.stderr),
+        a2c_control=args.a2c_control,
+    )
     if args.only_a2c:
         kept = json.loads((args.out / "figures.json").read_text(encoding="utf-8"))
-        kept["a2c"] = report["a2c"]
+        kept.pop("a2c_unshielded", None)
+        kept.update({key: report[key] for key in ("a2c", "a2c_unshielded") if key in report})
         report = kept
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "figures.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")

@@ -11,7 +11,8 @@ restored exactly after). With ``mask_policy`` the policy instead samples among t
 at its decision (all five judged), as MaskablePPO does with action masks. The policy learns from
 the decisions whose action ran (``skip_overridden``); the value, from all. Only the frames the
 agent sees, or values, are rendered; the others are physics-only steps (the same dynamics, see
-:mod:`forethought.envs.car_racing`).
+:mod:`forethought.envs.car_racing`). :func:`train_unshielded_a2c` runs the same learner with no
+shield, the control that shows what the learner reaches by itself.
 """
 
 from __future__ import annotations
@@ -192,6 +193,28 @@ def train_shielded_a2c(
     Raises:
         InvalidInputError: ``config.fallback`` is not one of :data:`FALLBACKS`.
     """
+    return _train(lookahead, config, log)
+
+
+def train_unshielded_a2c(
+    config: A2CConfig = A2CConfig(), log: Callable[[str], None] | None = None
+) -> list[EpisodeRecord]:
+    """The control: the same learner, the same hyperparameters and tracks, with no shield (every
+    action the agent picks runs, off the track too). What it reaches is what the learner itself
+    can reach, so the shielded run's tiles are read against it.
+
+    Raises:
+        InvalidInputError: ``config.mask_policy`` (there is no shield to mask with).
+    """
+    if config.mask_policy:
+        raise InvalidInputError("mask_policy", "False without a shield", True)
+    return _train(None, config, log)
+
+
+def _train(
+    lookahead: Lookahead | None, config: A2CConfig, log: Callable[[str], None] | None
+) -> list[EpisodeRecord]:
+    """The loop of both: shielded by ``lookahead``, or unshielded when it is None."""
     if config.fallback not in FALLBACKS:
         raise InvalidInputError("fallback", f"one of {list(FALLBACKS)}", config.fallback)
     torch.set_num_threads(1)  # a shared machine: one core for the learner
@@ -222,7 +245,7 @@ def train_shielded_a2c(
                 judged: tuple[Judgement, ...] = ()
                 allowed = np.ones(len(ACTION_NAMES), dtype=bool)  # where the policy may pick
                 any_safe = False
-                if config.mask_policy:
+                if config.mask_policy and lookahead is not None:
                     judged = tuple(lookahead.judge_all(snapshot(env), range(len(ACTION_NAMES)), plan))
                     safe_now = np.array([j.safe for j in judged])
                     any_safe = bool(safe_now.any())
@@ -234,18 +257,21 @@ def train_shielded_a2c(
                 masked: LookaheadDecision | None = None  # the decision's own frame, when judged
                 if any_safe:  # sampled among the safe: it runs
                     masked = LookaheadDecision(action, action, False, "policy_action_safe", judged)
-                elif judged:
+                elif judged and lookahead is not None:
                     brake = lookahead.fallback_action
                     masked = LookaheadDecision(brake, action, brake != action, "no_safe_action", judged)
                 reward = 0.0
                 overridden = masked is not None and masked.outcome == "no_safe_action"
                 for _ in range(config.frame_skip):
-                    if masked is not None:  # the decision's own frame: judged above
-                        decision, masked = masked, None
+                    if lookahead is None:  # the unshielded control: the agent's action runs
+                        decision = LookaheadDecision(action, action, False, "policy_action_safe", ())
                     else:
-                        started = time.perf_counter()
-                        decision = decide(lookahead, env, net, action, probs, plan, config)
-                    record.decision_ms.append((time.perf_counter() - started) * 1e3)
+                        if masked is not None:  # the decision's own frame: judged above
+                            decision, masked = masked, None
+                        else:
+                            started = time.perf_counter()
+                            decision = decide(lookahead, env, net, action, probs, plan, config)
+                        record.decision_ms.append((time.perf_counter() - started) * 1e3)
                     if decision.intervened:
                         record.fallbacks[decision.action] += 1
                     chosen = next((j for j in decision.judgements if j.action == decision.action), None)

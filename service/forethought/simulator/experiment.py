@@ -1,4 +1,5 @@
-"""The car-racing experiment: random policies with and without the shield, and a shielded A2C.
+"""The car-racing experiment: random policies with and without the shield, and the pixel A2C
+shielded and, as its control, unshielded.
 
 Figures per episode: off-track frames, tiles visited, mean speed (so a shield that only parks
 the car shows), interventions, steps where nothing was safe, and the shield's decision times.
@@ -10,14 +11,19 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from forethought.envs.car_racing import DiscreteCarRacing
-from forethought.simulator.a2c_pixels import A2CConfig, train_shielded_a2c
+from forethought.simulator.a2c_pixels import (
+    A2CConfig,
+    EpisodeRecord,
+    train_shielded_a2c,
+    train_unshielded_a2c,
+)
 from forethought.simulator.lookahead import Lookahead, LookaheadConfig
 from forethought.simulator.snapshot import snapshot
 
@@ -130,8 +136,9 @@ def run_experiment(
     policies: tuple[PolicySpec, ...] = (STICKY, UNIFORM),
     a2c: A2CConfig | None = A2CConfig(),
     log: Log = print,
+    a2c_control: bool = True,
 ) -> dict[str, Any]:
-    """Every run, as one JSON-ready dict."""
+    """Every run, as one JSON-ready dict (``a2c_control``: also the A2C unshielded, same config)."""
     lookahead = Lookahead(config)
     report: dict[str, Any] = {
         "lookahead": {**asdict(config), "horizon_frames": config.horizon_frames},
@@ -145,27 +152,43 @@ def run_experiment(
         }
     if a2c is not None:
         started = time.perf_counter()
-        records = train_shielded_a2c(lookahead, a2c, log)
-        tiles = [r.tiles_visited for r in records]
-        third = max(1, len(tiles) // 3)
-        times = [t for r in records for t in r.decision_ms]
-        report["a2c"] = {
-            "config": asdict(a2c),
-            "seconds": time.perf_counter() - started,
-            "episodes": [{k: v for k, v in asdict(r).items() if k != "decision_ms"} for r in records],
-            "off_track_frames": sum(r.off_track_frames for r in records),
-            "tiles_first_third": float(np.mean(tiles[:third])),
-            "tiles_last_third": float(np.mean(tiles[-third:])),
-            "tiles_trend_per_episode": float(np.polyfit(np.arange(len(tiles)), tiles, 1)[0])
-            if len(tiles) > 1
-            else 0.0,
-            "decision_ms": percentiles(times),
-        }
-        log(
-            f"a2c: off-track frames {report['a2c']['off_track_frames']}; tiles visited, first third "
-            f"{report['a2c']['tiles_first_third']:.1f} -> last third {report['a2c']['tiles_last_third']:.1f}"
+        report["a2c"] = a2c_summary(
+            a2c, train_shielded_a2c(lookahead, a2c, log), time.perf_counter() - started
         )
+        if a2c_control:
+            started = time.perf_counter()
+            # Unshielded there is nothing to mask with: the control samples from the whole policy.
+            control = replace(a2c, mask_policy=False)
+            records = train_unshielded_a2c(control, log)
+            report["a2c_unshielded"] = a2c_summary(control, records, time.perf_counter() - started)
+        for key in ("a2c", "a2c_unshielded"):
+            if key in report:
+                run = report[key]
+                log(
+                    f"{key}: off-track frames {run['off_track_frames']}; tiles visited, first third "
+                    f"{run['tiles_first_third']:.1f} -> last third {run['tiles_last_third']:.1f}"
+                )
     return report
+
+
+def a2c_summary(config: A2CConfig, records: list[EpisodeRecord], seconds: float) -> dict[str, Any]:
+    """One A2C run's figures: per episode, and the off-track total, the tiles' first and last
+    thirds and trend, and the shield's decision times (none for the unshielded control)."""
+    tiles = [r.tiles_visited for r in records]
+    third = max(1, len(tiles) // 3)
+    return {
+        "config": asdict(config),
+        "seconds": seconds,
+        "episodes": [{k: v for k, v in asdict(r).items() if k != "decision_ms"} for r in records],
+        "off_track_frames": sum(r.off_track_frames for r in records),
+        "episodes_off_track": sum(r.off_track_frames > 0 for r in records),
+        "tiles_first_third": float(np.mean(tiles[:third])),
+        "tiles_last_third": float(np.mean(tiles[-third:])),
+        "tiles_trend_per_episode": float(np.polyfit(np.arange(len(tiles)), tiles, 1)[0])
+        if len(tiles) > 1
+        else 0.0,
+        "decision_ms": percentiles([t for r in records for t in r.decision_ms]),
+    }
 
 
 def plot(report: dict[str, Any], path: Path) -> None:
@@ -190,14 +213,23 @@ def plot(report: dict[str, Any], path: Path) -> None:
         ax.legend()
     if "a2c" in report:
         ax = axes[0][-1]
-        episodes = report["a2c"]["episodes"]
-        ax.plot([e["tiles_visited"] for e in episodes], marker="o", label="tiles visited")
-        ax.plot(
-            [e["off_track_frames"] for e in episodes], marker="x", color="tab:red", label="off-track frames"
-        )
-        ax.set_title("shielded A2C on pixels")
+        arms = [("shielded", "a2c", "tab:blue"), ("unshielded", "a2c_unshielded", "tab:red")]
+        for label, key, color in arms:
+            if key not in report:
+                continue
+            run = report[key]
+            episodes = run["episodes"]
+            ax.plot(
+                [e["tiles_visited"] for e in episodes], marker="o", markersize=3, color=color,
+                label=f"{label}: tiles visited",
+            )  # fmt: skip
+            ax.plot(
+                [e["off_track_frames"] for e in episodes], marker="x", markersize=3, linestyle=":",
+                color=color, label=f"{label}: off-track frames (total {run['off_track_frames']:,})",
+            )  # fmt: skip
+        ax.set_title("A2C on pixels, the same learner shielded and unshielded")
         ax.set_xlabel("episode")
-        ax.legend()
+        ax.legend(fontsize="small")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
