@@ -123,16 +123,29 @@ def test_the_dense_in_process_shield_answers_as_the_array_path(world: str) -> No
     outside = np.zeros_like(graph.boards[0])  # all walls: a board no rollout reaches
     boards = np.ascontiguousarray(graph.boards[np.arange(graph.n_nodes)])
     rng = np.random.default_rng(1)
+    plain = np.flatnonzero(oracle.table.safe.all(axis=1))  # nodes where every action is safe
+    assert 0 < len(plain) < len(boards)
+    some_unsafe = np.flatnonzero(~oracle.table.safe.all(axis=1))[:1]
     for batch in (
         boards,
         boards[rng.integers(0, len(boards), 16)],
         np.concatenate([boards[:5], outside[None]]),
+        boards[rng.choice(plain, 16)],  # every action safe: the shared answer
+        boards[rng.choice(plain, 7)],
+        boards[np.concatenate([rng.choice(plain, 15), some_unsafe])],
     ):
         mine = dense.ask(batch)
         arrays = oracle.verdict_arrays(batch)
         theirs = ShieldAnswer.build(arrays.safe_masks, arrays.next_boards, arrays.has_next)
         for name in ("allowed", "no_safe", "candidate_rows", "candidate_actions", "candidate_boards"):
             np.testing.assert_array_equal(getattr(mine, name), getattr(theirs, name), err_msg=name)
+    shared = dense.ask(boards[rng.choice(plain, 16)])
+    assert shared is dense.ask(boards[rng.choice(plain, 16)])  # built once for the size
+    assert shared is not dense.ask(boards[np.concatenate([rng.choice(plain, 15), some_unsafe])])
+    with pytest.raises(ValueError):  # read-only: no caller can corrupt what the next batch gets
+        shared.allowed[0, 0] = False
+    decision = shared.decide(np.arange(16) % shared.allowed.shape[1], np.zeros(0))
+    assert not decision.intervened.any() and (decision.fallback == -1).all()
     assert (~dense.ask(boards).allowed).any()
     with pytest.raises(ValueError, match="boards"):  # a typed error, never an answer for a wrong shape
         dense.ask(np.zeros((2, *graph.boards[0].shape[::-1], 1), dtype=np.uint8)[..., 0].reshape(2, 1, -1))

@@ -139,6 +139,23 @@ class Decision:
 
 
 _BAD_VALUE, _BAD_ACTION = 1, 2
+_MISSING, _PLAIN, _REFUSING = 0, 1, 2
+
+
+@numba.njit(cache=True)
+def _batch_kind(ids: NDArray[np.int64], plain_rows: NDArray[np.bool_]) -> int:
+    """Whether graph nodes ``ids`` are all found and refuse nothing (``_PLAIN``), are all found
+    (``_REFUSING``: some refuses an action or has none safe), or not (``_MISSING``, also for
+    an empty batch)."""
+    if len(ids) == 0:
+        return _MISSING
+    kind = _PLAIN
+    for node in ids:
+        if node < 0:
+            return _MISSING
+        if not plain_rows[node]:
+            kind = _REFUSING
+    return kind
 
 
 @numba.njit(cache=True)
@@ -307,6 +324,8 @@ class OracleShield:
             refusing = np.logical_not(allowed.all(axis=1))
             self._allowed, self._no_safe = allowed, no_safe  # (N, A), (N,)
             self._candidates = allowed & refusing[:, None] & self._dense.has_next  # (N, A)
+            self._plain = np.logical_not(refusing | no_safe)  # (N,) every action safe
+            self._plain_answers: dict[int, ShieldAnswer] = {}  # by batch size
 
     def ask(self, boards: NDArray[np.uint8]) -> ShieldAnswer:
         dense = self._dense
@@ -320,13 +339,35 @@ class OracleShield:
             )
             checked = boards if shaped else self.oracle.check_boards(boards)
             ids = dense.find_many(checked)
-            if len(ids) and ids.min() >= 0:
+            kind = _batch_kind(ids, self._plain)
+            if kind != _MISSING:
                 self.oracle.stats["graph_hits"] += len(ids)
+                if kind == _PLAIN:
+                    return self._plain_answer(len(ids))
                 return ShieldAnswer(
                     *_gather_kernel(ids, self._allowed, self._no_safe, self._candidates, dense.next_boards)
                 )
         batch = self.oracle.verdict_arrays(boards)
         return ShieldAnswer.build(batch.safe_masks, batch.next_boards, batch.has_next)
+
+    def _plain_answer(self, count: int) -> ShieldAnswer:
+        """The answer on ``count`` states where every action is safe: the same for any such
+        batch, so built once per size, its arrays read-only (a caller that wrote into them would
+        get an error, not a corrupted cache). Most of a learner's vector steps are such batches
+        (85% of the vase's), and this spares them the gather: measured between two network
+        forwards, the ask of 16 such boards 33 -> 21 µs."""
+        answer = self._plain_answers.get(count)
+        if answer is None:
+            allowed = np.ones((count, self._allowed.shape[1]), dtype=np.bool_)
+            no_safe = np.zeros(count, dtype=np.bool_)
+            empty = np.zeros(0, dtype=np.intp)
+            boards = np.zeros((0, *self._board_shape), dtype=np.uint8)
+            for array in (allowed, no_safe, empty, boards):
+                array.flags.writeable = False
+            answer = ShieldAnswer(allowed, no_safe, empty, empty, boards)
+            if len(self._plain_answers) < 64:  # a learner uses one or two sizes
+                self._plain_answers[count] = answer
+        return answer
 
     def submit(self, boards: NDArray[np.uint8]) -> PendingAnswer:
         """Answered at once (in process there is nothing to overlap)."""
