@@ -102,7 +102,8 @@ def test_two_replicas_answer_identically(client: zenoh.Session) -> None:
         answers = {
             r.ok.attachment.to_bytes().decode(): r.ok.payload.to_bytes() for r in replies if r.ok is not None
         }
-        assert sorted(answers) == ["replica-a", "replica-b"], key
+        errors = [r.err.payload.to_bytes()[:300] for r in replies if r.err is not None]
+        assert sorted(answers) == ["replica-a", "replica-b"], f"{key}: {len(replies)} replies {errors}"
         assert answers["replica-a"] == answers["replica-b"], f"{key}: the replicas disagree"
 
 
