@@ -47,7 +47,9 @@ def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
     add_lookahead_arguments(parser)
     parser.add_argument("--out", type=Path, default=Path("results/car_racing"), help="JSON and PNG folder")
     parser.add_argument("--episodes", type=int, default=20, help="episodes per random policy")
-    parser.add_argument("--a2c-episodes", type=int, default=80, help="shielded A2C episodes (0: none)")
+    parser.add_argument(
+        "--a2c-episodes", type=int, default=80, help="A2C episodes, shielded and in the control (0: none)"
+    )
     parser.add_argument("--quick", action="store_true", help="3 short episodes of each (a smoke run)")
     parser.add_argument(
         "--only-a2c",
