@@ -1,14 +1,25 @@
 """Two replicas (separate processes, same configuration) behind one zenoh router on 127.0.0.1.
 
-The router is a zenoh session opened in router mode by the test; the replicas connect to it in
-client mode, as they would behind zenohd. They answer identically, and when one stops in the
-middle of a stream of queries the other answers the rest: none is lost.
+The router is a process of its own, a zenoh session in router mode with zenoh's own runtime
+layout, as zenohd would be; the replicas connect to it in client mode. They answer identically,
+and when one stops in the middle of a stream of queries the other answers the rest: none is lost.
+
+Why a process of its own: a router inside the test process shares that process's zenoh runtime,
+which the client library folds into one worker thread. A router forwarding replies pushes them
+onto the outgoing link's queue and waits when it is full (replies are never dropped); on one
+worker thread the task that would drain that queue is the one waiting, so a burst of large
+replies can stall the router for seconds. (On 2026-12-13, 2 of 3 fresh-clone CI runs lost the
+replies to the query after a large batch with the router in the test process; the likely cause,
+not proven: zenoh issue #1053 describes runtimes hung on such blocking pushes.)
 """
 
 from __future__ import annotations
 
 import json
+import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -19,7 +30,6 @@ import pytest
 import zenoh
 
 from forethought.pipeline import exact_graph, open_world
-from forethought.service.zenoh_adapter import session_config
 from forethought_client import wire
 
 from .conftest import LiveService, free_port, start_service, zenoh_client
@@ -28,12 +38,44 @@ SOKOBAN = "forethought/SideEffectsSokoban-0-v0"
 KEY = wire.key_expr("sokoban-0", "safe-actions")
 
 
+_ROUTER = """
+import json, sys, zenoh
+config = zenoh.Config()
+config.insert_json5("mode", '"router"')
+config.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+config.insert_json5("connect/endpoints", "[]")
+config.insert_json5("scouting/multicast/enabled", "false")
+config.insert_json5("scouting/gossip/enabled", "false")
+session = zenoh.open(config)
+print("ready", flush=True)
+sys.stdin.read()  # until the test closes our stdin
+session.close()
+"""
+
+
 @pytest.fixture
 def router() -> Iterator[str]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    session = zenoh.open(session_config("router", [endpoint], []))
-    yield endpoint
-    session.close()
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}  # zenoh's own layout
+    process = subprocess.Popen(
+        [sys.executable, "-c", _ROUTER, endpoint],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        env=env,
+    )
+    try:
+        assert process.stdout is not None and process.stdout.readline() == b"ready\n", (
+            "the router did not start"
+        )
+        yield endpoint
+    finally:
+        if process.stdin is not None:
+            process.stdin.close()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
 
 
 def replica_tokens(session: zenoh.Session) -> list[str]:
