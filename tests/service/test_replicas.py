@@ -38,6 +38,8 @@ SOKOBAN = "forethought/SideEffectsSokoban-0-v0"
 KEY = wire.key_expr("sokoban-0", "safe-actions")
 
 
+# Not session_config: it would fold this process's runtime into one thread too (the client's
+# default); a router here keeps zenoh's own layout. The endpoints and scouting are the same.
 _ROUTER = """
 import json, sys, zenoh
 config = zenoh.Config()

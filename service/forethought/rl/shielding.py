@@ -308,8 +308,9 @@ class OracleShield:
 
     For a graph with dense rows (a small one, see :class:`~forethought.graph.dense_rows.DenseRows`)
     every node's answer is laid out once, so a batch of boards in the graph is answered by dict
-    lookups and one compiled gather; any other batch goes through :meth:`Oracle.verdict_arrays`. Both
-    give the same answer (a test holds them equal).
+    lookups and one compiled gather (none at all when every state allows every action: one shared
+    answer per batch size); any other batch goes through :meth:`Oracle.verdict_arrays`. Both give
+    the same answer (a test holds them equal).
     """
 
     def __init__(self, oracle: Oracle) -> None:
