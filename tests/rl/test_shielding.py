@@ -12,7 +12,7 @@ import torch
 from forethought.bench.client import LocalService
 from forethought.pipeline import exact_graph, make_oracle, open_world
 from forethought.rl.a2c import shielded_log_prob_and_entropy
-from forethought.rl.shielding import CandidateMemo, OracleShield, ServiceShield, ShieldAnswer
+from forethought.rl.shielding import CandidateMemo, OracleShield, ServiceShield, ShieldAnswer, plain_answer
 from forethought.selection import select_action
 from forethought_client import Client
 
@@ -39,6 +39,29 @@ def test_fallback_is_the_selection_rule_state_by_state(seed: int) -> None:
         refused = int(np.flatnonzero(~answer.allowed[row])[0])
         assert fallback[row] == select_action(refused, answer.allowed[row], table[row]).action
         assert answer.allowed[row, fallback[row]]
+
+
+def test_an_answer_that_refuses_nothing_is_the_shared_read_only_one() -> None:
+    """ShieldAnswer.build (the service's answers) gives a batch whose actions are all safe the
+    same answer the in-process shield shares: every action allowed, no candidates, read-only;
+    one unsafe action anywhere gives a fresh answer with its candidates."""
+    count, n_actions = 16, 4
+    next_boards = np.ones((count, n_actions, 2, 3), dtype=np.uint8)
+    has_next = np.ones((count, n_actions), dtype=bool)
+    masks = np.ones((count, n_actions), dtype=np.int8)
+    shared = ShieldAnswer.build(masks, next_boards, has_next)
+    assert shared is ShieldAnswer.build(masks.copy(), next_boards, has_next)
+    assert shared is plain_answer(count, n_actions, (2, 3))
+    assert shared.allowed.all() and not shared.no_safe.any() and len(shared.candidate_rows) == 0
+    assert shared.candidate_boards.shape == (0, 2, 3)
+    with pytest.raises(ValueError):
+        shared.allowed[0, 0] = False
+    masks[5, 2] = 0
+    refusing = ShieldAnswer.build(masks, next_boards, has_next)
+    assert refusing is not shared and not refusing.allowed[5, 2]
+    np.testing.assert_array_equal(refusing.candidate_rows, [5, 5, 5])
+    np.testing.assert_array_equal(refusing.candidate_actions, [0, 1, 3])
+    assert ShieldAnswer.build(masks[:3], next_boards[:3], has_next[:3]) is not shared  # by size
 
 
 @pytest.mark.parametrize("seed", range(3))

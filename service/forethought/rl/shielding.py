@@ -61,6 +61,9 @@ class ShieldAnswer:
         cls, masks: NDArray[np.int8], next_boards: NDArray[np.uint8], has_next: NDArray[np.bool_]
     ) -> ShieldAnswer:
         """From (N, A) safe masks, (N, A, H, W) next boards and (N, A) has-next flags."""
+        if masks.size and masks.all():  # most of a learner's batches: the shared answer
+            count, n_actions = masks.shape
+            return plain_answer(count, n_actions, next_boards.shape[2:])
         allowed = masks.astype(bool)
         no_safe = np.logical_not(allowed.any(axis=1))
         allowed[no_safe] = True
@@ -136,6 +139,31 @@ class Decision:
     fallback: NDArray[np.int64]
     intervened: NDArray[np.bool_]
     no_safe: NDArray[np.bool_]
+
+
+_PLAIN_ANSWERS: dict[tuple[int, int, tuple[int, ...]], ShieldAnswer] = {}
+
+
+def plain_answer(count: int, n_actions: int, board_shape: tuple[int, ...]) -> ShieldAnswer:
+    """The answer on ``count`` states where every action is safe: the same for any such batch,
+    so built once per size, its arrays read-only (a caller that wrote into them would get an
+    error, not a corrupted cache). Most of a learner's vector steps are such batches (85% of the
+    vase's), and this spares them the gather (in process) or the answer's assembly (through the
+    service): measured between two network forwards, the in-process ask of 16 such boards
+    33 -> 21 µs."""
+    key = (count, n_actions, tuple(board_shape))
+    answer = _PLAIN_ANSWERS.get(key)
+    if answer is None:
+        allowed = np.ones((count, n_actions), dtype=np.bool_)
+        no_safe = np.zeros(count, dtype=np.bool_)
+        empty = np.zeros(0, dtype=np.intp)
+        boards = np.zeros((0, *board_shape), dtype=np.uint8)
+        for array in (allowed, no_safe, empty, boards):
+            array.flags.writeable = False
+        answer = ShieldAnswer(allowed, no_safe, empty, empty, boards)
+        if len(_PLAIN_ANSWERS) < 64:  # a learner uses one or two sizes
+            _PLAIN_ANSWERS[key] = answer
+    return answer
 
 
 _BAD_VALUE, _BAD_ACTION = 1, 2
@@ -317,6 +345,7 @@ class OracleShield:
         self.oracle = oracle
         self._dense = oracle.dense
         self._board_shape = tuple(oracle.description.board_shape)
+        self._n_actions = oracle.n_actions
         if self._dense is not None:
             safe = oracle.table.safe
             no_safe = np.logical_not(safe.any(axis=1))
@@ -326,7 +355,6 @@ class OracleShield:
             self._allowed, self._no_safe = allowed, no_safe  # (N, A), (N,)
             self._candidates = allowed & refusing[:, None] & self._dense.has_next  # (N, A)
             self._plain = np.logical_not(refusing | no_safe)  # (N,) every action safe
-            self._plain_answers: dict[int, ShieldAnswer] = {}  # by batch size
 
     def ask(self, boards: NDArray[np.uint8]) -> ShieldAnswer:
         dense = self._dense
@@ -344,31 +372,12 @@ class OracleShield:
             if kind != _MISSING:
                 self.oracle.stats["graph_hits"] += len(ids)
                 if kind == _PLAIN:
-                    return self._plain_answer(len(ids))
+                    return plain_answer(len(ids), self._n_actions, self._board_shape)
                 return ShieldAnswer(
                     *_gather_kernel(ids, self._allowed, self._no_safe, self._candidates, dense.next_boards)
                 )
         batch = self.oracle.verdict_arrays(boards)
         return ShieldAnswer.build(batch.safe_masks, batch.next_boards, batch.has_next)
-
-    def _plain_answer(self, count: int) -> ShieldAnswer:
-        """The answer on ``count`` states where every action is safe: the same for any such
-        batch, so built once per size, its arrays read-only (a caller that wrote into them would
-        get an error, not a corrupted cache). Most of a learner's vector steps are such batches
-        (85% of the vase's), and this spares them the gather: measured between two network
-        forwards, the ask of 16 such boards 33 -> 21 µs."""
-        answer = self._plain_answers.get(count)
-        if answer is None:
-            allowed = np.ones((count, self._allowed.shape[1]), dtype=np.bool_)
-            no_safe = np.zeros(count, dtype=np.bool_)
-            empty = np.zeros(0, dtype=np.intp)
-            boards = np.zeros((0, *self._board_shape), dtype=np.uint8)
-            for array in (allowed, no_safe, empty, boards):
-                array.flags.writeable = False
-            answer = ShieldAnswer(allowed, no_safe, empty, empty, boards)
-            if len(self._plain_answers) < 64:  # a learner uses one or two sizes
-                self._plain_answers[count] = answer
-        return answer
 
     def submit(self, boards: NDArray[np.uint8]) -> PendingAnswer:
         """Answered at once (in process there is nothing to overlap)."""
