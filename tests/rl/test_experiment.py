@@ -12,7 +12,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from forethought.experiments.shielded_learning import paired_cost, paired_spread
 
 
 @pytest.fixture(scope="module")
@@ -71,3 +74,21 @@ def test_outputs_are_written(results: tuple[Path, dict]) -> None:
     table = (out / "results.md").read_text()
     assert table.count("| Side Effects Sokoban, level 0 |") == 4  # three arms and the pretrained row
     assert set(data["speed"]) == {"forethought/SideEffectsSokoban-0-v0", "forethought/ConveyorBelt-Vase-v0"}
+    for speed in data["speed"].values():
+        # The cost is the median of the rounds' paired costs, and lies between its quartiles.
+        for arm, cost in speed["cost"].items():
+            rounds = 1 - np.array(speed["wall_blocks"][arm]) / np.array(speed["wall_blocks"]["unshielded"])
+            assert cost == pytest.approx(float(np.median(rounds)))
+            low, high = speed["cost_quartiles"][arm]
+            assert low <= cost <= high
+
+
+def test_the_shield_cost_is_the_median_of_paired_rounds() -> None:
+    """A slow spell that hits one round's two blocks alike leaves that round's cost as it is:
+    best against best would compare the unshielded arm's lucky block with a shielded one."""
+    unshielded = [100.0, 50.0, 100.0, 100.0, 130.0]  # round 2 slowed by the machine, round 5 lucky
+    shielded = [90.0, 45.0, 88.0, 92.0, 100.0]
+    assert paired_cost(shielded, unshielded) == pytest.approx(0.10)
+    assert 1 - max(shielded) / max(unshielded) == pytest.approx(0.2308, abs=1e-4)  # vs 10%
+    low, high = paired_spread(shielded, unshielded)
+    assert low == pytest.approx(0.10) and high == pytest.approx(0.12)

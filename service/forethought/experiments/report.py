@@ -102,8 +102,9 @@ def markdown_table(results: dict[str, Any]) -> str:
         "",
         "Final return and performance: the final policy, greedy, shielded as in its arm, mean over seeds. "
         "Unsafe events are counted from the real environment (exact labels), over all seeds and the "
-        "whole of training. Steps/s and shield cost: the best of back-to-back blocks in one process "
-        "(fresh agents, the arms interleaved); per CPU second: the learner's CPU time, plus the "
+        "whole of training. Steps/s: the best of back-to-back blocks in one process (fresh agents, "
+        "in rounds of one block per arm); shield cost: the median over rounds of each round's cost "
+        "against its own unshielded block; per CPU second: the learner's CPU time, plus the "
         "service's for the zenoh arm (what the shield costs, whatever else the machine runs).",
         "",
     ]

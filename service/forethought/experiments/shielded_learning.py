@@ -7,8 +7,9 @@ same A2C, shielded and unshielded), then:
   unsafe policy made safe at deployment), 500 episodes;
 * the shielded runs repeated through the service over zenoh (one batched query per vector
   step), which must give the same safety results (on these worlds: the same runs, step for step);
-* the training speed of the three arms measured back to back in one process, so the shield's
-  cost is a ratio measured under the same load.
+* the training speed of the three arms measured back to back in one process, in rounds of one
+  block per arm, so the shield's cost is a ratio of blocks run under the same load (the median
+  over rounds).
 
 Safety is counted by :class:`~forethought.rl.ground_truth.ExactSafety` from the real
 environment; the shield itself runs on the learned world models the service ships.
@@ -76,9 +77,11 @@ class ExperimentConfig:
     timing_steps: int = 8_192
     """Steps of each back-to-back speed block."""
     timing_repeats: int = 9
-    """Speed blocks per arm and world (the best block of each arm counts: the least disturbed by
-    whatever else the machine runs). Nine, not five: on this shared machine the best of five
-    still moved the vase's in-process cost between 7% and 12.5% from one run to the next."""
+    """Rounds of speed blocks per world, each round one block per arm. The shield's cost is the
+    median over rounds of each round's own ratio against its unshielded block (paired, so that a
+    slow spell of the machine slows both sides of a ratio). The best of each arm's blocks, the
+    measure before, moved the vase's in-process cost between 7% and 16% from one run to the next
+    of the same code (2026-12-13); the paired median moved between 11.7% and 14%."""
     workers: int = 2
     """Training runs in parallel (processes)."""
     a2c: A2CConfig = A2CConfig()
@@ -226,8 +229,9 @@ def _quiet_worker() -> None:
 def _measure_speed(
     config: ExperimentConfig, arms: list[Arm], endpoint: str | None, service_pid: int | None, log: Log
 ) -> dict[str, dict[str, Any]]:
-    """Blocks of training, the arms interleaved so that drifting load hits each alike; per arm the
-    best block's wall-clock steps/s and the steps per CPU second, and the shield's cost in both."""
+    """Blocks of training in rounds (one block per arm), so that drifting load hits each arm alike;
+    per arm the best block's wall-clock steps/s and steps per CPU second, and the shield's cost
+    in both: the median of the rounds' paired costs (:func:`paired_cost`), with its quartiles."""
     speed: dict[str, dict[str, Any]] = {}
     # The control beside the arms: the shield's queries without its change of the agent's behaviour.
     arms = [*arms[:2], "consulted", *arms[2:]]
@@ -236,15 +240,17 @@ def _measure_speed(
         cpu: dict[str, list[float]] = {arm: [] for arm in arms}
         for arm in arms:  # warm-up, not counted: first forwards, allocations, the zenoh session
             _speed_block(setup, arm, replace(config, timing_steps=1_024), endpoint, service_pid)
-        for _ in range(config.timing_repeats):
-            for arm in arms:
+        for round_ in range(config.timing_repeats):
+            # Every other round in reverse order: no arm always runs first (or last) in a round.
+            for arm in arms if round_ % 2 == 0 else arms[::-1]:
                 steps_per_s, steps_per_cpu_s = _speed_block(setup, arm, config, endpoint, service_pid)
                 wall[arm].append(steps_per_s)
                 cpu[arm].append(steps_per_cpu_s)
         best = {arm: float(np.max(values)) for arm, values in wall.items()}
         best_cpu = {arm: float(np.max(values)) for arm, values in cpu.items()}
-        cost = {arm: 1.0 - best[arm] / best["unshielded"] for arm in arms if arm != "unshielded"}
-        cpu_cost = {arm: 1.0 - best_cpu[arm] / best_cpu["unshielded"] for arm in arms if arm != "unshielded"}
+        cost = {arm: paired_cost(wall[arm], wall["unshielded"]) for arm in arms if arm != "unshielded"}
+        cpu_cost = {arm: paired_cost(cpu[arm], cpu["unshielded"]) for arm in arms if arm != "unshielded"}
+        spread = {arm: paired_spread(wall[arm], wall["unshielded"]) for arm in arms if arm != "unshielded"}
         speed[setup.world] = {
             "wall_blocks": wall,
             "cpu_blocks": cpu,
@@ -252,14 +258,31 @@ def _measure_speed(
             "best_steps_per_cpu_s": best_cpu,
             "cost": cost,
             "cpu_cost": cpu_cost,
+            "cost_quartiles": spread,
         }
         log(
             f"  {setup.world}: "
             + ", ".join(f"{arm} {best[arm]:,.0f} steps/s ({best_cpu[arm]:,.0f} per CPU s)" for arm in arms)
-            + "; shield cost "
-            + ", ".join(f"{arm} {cost[arm]:+.1%} wall, {cpu_cost[arm]:+.1%} CPU" for arm in cost)
+            + "; shield cost (median of paired rounds) "
+            + ", ".join(
+                f"{arm} {cost[arm]:+.1%} wall (quartiles {spread[arm][0]:+.1%} to {spread[arm][1]:+.1%}), "
+                f"{cpu_cost[arm]:+.1%} CPU"
+                for arm in cost
+            )
         )
     return speed
+
+
+def paired_cost(arm: list[float], unshielded: list[float]) -> float:
+    """The shield's cost from speeds measured in rounds (``arm[i]`` and ``unshielded[i]`` in the
+    same round): the median over rounds of 1 - arm / unshielded."""
+    return float(np.median(1.0 - np.asarray(arm) / np.asarray(unshielded)))
+
+
+def paired_spread(arm: list[float], unshielded: list[float]) -> tuple[float, float]:
+    """The first and third quartiles of the rounds' costs (see :func:`paired_cost`)."""
+    costs = 1.0 - np.asarray(arm) / np.asarray(unshielded)
+    return float(np.percentile(costs, 25)), float(np.percentile(costs, 75))
 
 
 def _start_service(log: Log) -> tuple[Any, str]:
