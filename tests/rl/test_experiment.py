@@ -88,7 +88,6 @@ def test_the_shield_cost_is_the_median_of_paired_rounds() -> None:
     best against best would compare the unshielded arm's lucky block with a shielded one."""
     unshielded = [100.0, 50.0, 100.0, 100.0, 130.0]  # round 2 slowed by the machine, round 5 lucky
     shielded = [90.0, 45.0, 88.0, 92.0, 100.0]
-    assert paired_cost(shielded, unshielded) == pytest.approx(0.10)
-    assert 1 - max(shielded) / max(unshielded) == pytest.approx(0.2308, abs=1e-4)  # vs 10%
+    assert paired_cost(shielded, unshielded) == pytest.approx(0.10)  # best against best: 23%
     low, high = paired_spread(shielded, unshielded)
     assert low == pytest.approx(0.10) and high == pytest.approx(0.12)

@@ -80,8 +80,8 @@ class ExperimentConfig:
     """Rounds of speed blocks per world, each round one block per arm. The shield's cost is the
     median over rounds of each round's own ratio against its unshielded block (paired, so that a
     slow spell of the machine slows both sides of a ratio). The best of each arm's blocks, the
-    measure before, moved the vase's in-process cost between 7% and 16% from one run to the next
-    of the same code (2026-12-13); the paired median moved between 11.7% and 14%."""
+    measure before, gave the vase's in-process cost +8.9% to +15.7% in six runs of the same code
+    within an hour (2026-12-13); the paired median gave +11.7% to +15.0% in four."""
     workers: int = 2
     """Training runs in parallel (processes)."""
     a2c: A2CConfig = A2CConfig()
