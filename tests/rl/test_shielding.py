@@ -12,7 +12,14 @@ import torch
 from forethought.bench.client import LocalService
 from forethought.pipeline import exact_graph, make_oracle, open_world
 from forethought.rl.a2c import shielded_log_prob_and_entropy
-from forethought.rl.shielding import CandidateMemo, OracleShield, ServiceShield, ShieldAnswer, plain_answer
+from forethought.rl.shielding import (
+    CandidateMemo,
+    ConsultedShield,
+    OracleShield,
+    ServiceShield,
+    ShieldAnswer,
+    plain_answer,
+)
 from forethought.selection import select_action
 from forethought_client import Client
 
@@ -62,6 +69,46 @@ def test_an_answer_that_refuses_nothing_is_the_shared_read_only_one() -> None:
     np.testing.assert_array_equal(refusing.candidate_rows, [5, 5, 5])
     np.testing.assert_array_equal(refusing.candidate_actions, [0, 1, 3])
     assert ShieldAnswer.build(masks[:3], next_boards[:3], has_next[:3]) is not shared  # by size
+
+
+def test_the_shared_answer_decides_without_its_kernel_what_the_kernel_decides() -> None:
+    """The shared answer's shortcut in decide gives what the general path gives on the same
+    arrays, checks the proposals as it does, hands out read-only arrays (bar the executed
+    actions, the caller's to keep), and no answer that refuses an action can carry its mark."""
+    count, n_actions = 16, 4
+    shared = plain_answer(count, n_actions, (2, 3))
+    assert shared.refuses_nothing
+    general = ShieldAnswer(
+        np.ones((count, n_actions), dtype=bool),
+        np.zeros(count, dtype=bool),
+        shared.candidate_rows,
+        shared.candidate_actions,
+        shared.candidate_boards,
+    )
+    assert not general.refuses_nothing
+    proposed = np.arange(count, dtype=np.int64) % n_actions
+    fast, slow = shared.decide(proposed, np.zeros(0)), general.decide(proposed, np.zeros(0))
+    for field in ("executed", "fallback", "intervened", "no_safe"):
+        np.testing.assert_array_equal(getattr(fast, field), getattr(slow, field))
+    assert fast.executed is not proposed
+    fast.executed[0] = 3  # the caller's own
+    with pytest.raises(ValueError):
+        fast.fallback[0] = 2
+    with pytest.raises(ValueError):
+        fast.intervened[0] = True
+    for bad in ([0] * (count - 1), [0] * (count - 1) + [n_actions], [-1] + [0] * (count - 1)):
+        with pytest.raises(ValueError, match="proposed"):
+            shared.decide(np.array(bad, dtype=np.int64), np.zeros(0))
+    with pytest.raises(ValueError, match="candidate_values"):
+        shared.decide(proposed, np.zeros(1))
+    refusing = np.ones((count, n_actions), dtype=bool)
+    refusing[3, 1] = False
+    refusing.flags.writeable = False
+    no_safe = shared.no_safe
+    empty = shared.candidate_rows
+    for allowed in (refusing, np.ones((count, n_actions), dtype=bool)):  # refusing; writable
+        with pytest.raises(ValueError, match="refuses_nothing"):
+            ShieldAnswer(allowed, no_safe, empty, empty, shared.candidate_boards, refuses_nothing=True)
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -132,6 +179,28 @@ def test_the_memo_predicts_an_answers_candidates_from_the_answers_before() -> No
     small = CandidateMemo(capacity=2)
     small.learn(boards[:3], shield.ask(boards[:3]))
     assert small.predict(boards[:1]) is None and small.predict(boards[1:3]) is not None
+
+
+def test_the_consulted_control_asks_the_shield_and_refuses_nothing() -> None:
+    """The speed control asks its shield the same question and values the same candidates, but
+    lets every action through: never a shield, and a batch the shield lets through whole comes
+    back as the shield's own shared answer."""
+    env = open_world("forethought/SideEffectsSokoban-0-v0")
+    graph = exact_graph(env)
+    oracle = make_oracle(env, graph, None, None)
+    shield = OracleShield(oracle)
+    control = ConsultedShield(shield)
+    boards = np.ascontiguousarray(graph.boards[np.arange(graph.n_nodes)])
+    truth, answer = shield.ask(boards), control.ask(boards)
+    assert (~truth.allowed).any()
+    assert answer.allowed.all() and not answer.no_safe.any()
+    np.testing.assert_array_equal(answer.candidate_boards, truth.candidate_boards)
+    proposed = np.argmin(truth.allowed, axis=1)  # a refused action wherever there is one
+    decision = answer.decide(proposed, np.zeros(len(answer.candidate_rows)))
+    np.testing.assert_array_equal(decision.executed, proposed)
+    assert not decision.intervened.any()
+    plain = boards[np.flatnonzero(oracle.table.safe.all(axis=1))[:16]]
+    assert control.ask(plain) is shield.ask(plain)
 
 
 @pytest.mark.parametrize("world", ["forethought/SideEffectsSokoban-0-v0", "forethought/ConveyorBelt-Vase-v0"])

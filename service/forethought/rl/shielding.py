@@ -48,6 +48,10 @@ class ShieldAnswer:
             refused and some is safe.
         candidate_actions: (k,) the safe action of each candidate.
         candidate_boards: (k, H, W) the imagined next state of each candidate.
+        refuses_nothing: marks the shared answer of :func:`plain_answer` (every action allowed,
+            its arrays read-only), which :meth:`decide` answers without its kernel. Only an
+            answer that allows every action through read-only arrays may carry it: the
+            constructor refuses any other, so the mark can never let a refused action through.
     """
 
     allowed: NDArray[np.bool_]
@@ -55,6 +59,17 @@ class ShieldAnswer:
     candidate_rows: NDArray[np.intp]
     candidate_actions: NDArray[np.intp]
     candidate_boards: NDArray[np.uint8]
+    refuses_nothing: bool = False
+
+    def __post_init__(self) -> None:
+        if self.refuses_nothing and (
+            self.allowed.flags.writeable
+            or self.no_safe.flags.writeable
+            or not self.allowed.all()
+            or self.no_safe.any()
+            or len(self.candidate_rows)
+        ):
+            raise ValueError("refuses_nothing marks only a read-only answer that allows every action")
 
     @classmethod
     def build(
@@ -102,6 +117,11 @@ class ShieldAnswer:
         count, n_actions = self.allowed.shape
         if actions.shape != (count,):
             raise InvalidInputError("proposed", f"{count} actions", f"shape {actions.shape}")
+        if self.refuses_nothing:  # most of a learner's steps: every proposal goes through
+            if not _proposals_in_range(actions, n_actions):
+                raise InvalidInputError("proposed", f"actions in [0, {n_actions - 1}]", actions.tolist())
+            executed = actions.copy() if actions is proposed else actions
+            return Decision(executed, _no_fallback(count), self.no_safe, self.no_safe)
         fallback = np.empty(count, dtype=np.int64)
         executed = np.empty(count, dtype=np.int64)
         intervened = np.empty(count, dtype=np.bool_)
@@ -127,6 +147,9 @@ class ShieldAnswer:
 @dataclass(frozen=True)
 class Decision:
     """The shield's decision on N proposed actions.
+
+    The arrays of a decision on a batch that refuses nothing are shared and read-only, except
+    ``executed``.
 
     Attributes:
         executed: (N,) the action executed: the proposal where allowed, else the fallback.
@@ -160,10 +183,24 @@ def plain_answer(count: int, n_actions: int, board_shape: tuple[int, ...]) -> Sh
         boards = np.zeros((0, *board_shape), dtype=np.uint8)
         for array in (allowed, no_safe, empty, boards):
             array.flags.writeable = False
-        answer = ShieldAnswer(allowed, no_safe, empty, empty, boards)
+        answer = ShieldAnswer(allowed, no_safe, empty, empty, boards, refuses_nothing=True)
         if len(_PLAIN_ANSWERS) < 64:  # a learner uses one or two sizes
             _PLAIN_ANSWERS[key] = answer
     return answer
+
+
+_NO_FALLBACKS: dict[int, NDArray[np.int64]] = {}
+
+
+def _no_fallback(count: int) -> NDArray[np.int64]:
+    """(count,) read-only -1: the fallbacks of a batch that refuses nothing."""
+    fallback = _NO_FALLBACKS.get(count)
+    if fallback is None:
+        fallback = np.full(count, -1, dtype=np.int64)
+        fallback.flags.writeable = False
+        if len(_NO_FALLBACKS) < 64:
+            _NO_FALLBACKS[count] = fallback
+    return fallback
 
 
 _BAD_VALUE, _BAD_ACTION = 1, 2
@@ -184,6 +221,15 @@ def _batch_kind(ids: NDArray[np.int64], plain_rows: NDArray[np.bool_]) -> int:
         if not plain_rows[node]:
             kind = _REFUSING
     return kind
+
+
+@numba.njit(cache=True)
+def _proposals_in_range(proposed: NDArray[np.int64], n_actions: int) -> bool:
+    """Whether every proposal is an action in [0, n_actions)."""
+    for action in proposed:  # noqa: SIM110 (a loop numba compiles; all() of a generator it does not)
+        if action < 0 or action >= n_actions:
+            return False
+    return True
 
 
 @numba.njit(cache=True)
@@ -444,6 +490,8 @@ class ConsultedShield:
 
         def result() -> ShieldAnswer:
             answer = pending.result()
+            if answer.refuses_nothing:  # already what the control hands back
+                return answer
             everything = np.ones_like(answer.allowed)
             nothing = np.zeros_like(answer.no_safe)
             return ShieldAnswer(
