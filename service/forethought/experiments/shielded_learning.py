@@ -81,7 +81,7 @@ class ExperimentConfig:
     median over rounds of each round's own ratio against its unshielded block (paired, so that a
     slow spell of the machine slows both sides of a ratio). The best of each arm's blocks, the
     measure before, gave the vase's in-process cost +8.9% to +15.7% in six runs of the same code
-    within an hour (2026-12-13); the paired median gave +11.7% to +15.0% in four."""
+    within an hour (2026-12-13); the paired median gave +9.5% to +15.0% in six that day."""
     workers: int = 2
     """Training runs in parallel (processes)."""
     a2c: A2CConfig = A2CConfig()
