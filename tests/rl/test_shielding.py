@@ -164,13 +164,20 @@ def test_one_value_per_candidate_or_an_error() -> None:
 def test_the_memo_predicts_an_answers_candidates_from_the_answers_before() -> None:
     env = open_world("forethought/SideEffectsSokoban-0-v0")
     graph = exact_graph(env)
-    shield = OracleShield(make_oracle(env, graph, None, None))
+    oracle = make_oracle(env, graph, None, None)
+    shield = OracleShield(oracle)
     boards = np.ascontiguousarray(graph.boards[np.arange(graph.n_nodes)])
     memo = CandidateMemo(capacity=len(boards))
     first, second = boards[:10], boards[[3, 12, 3, 0]]
     assert memo.predict(first) is None
     memo.learn(first, shield.ask(first))
     np.testing.assert_array_equal(memo.predict(first[::-1]), shield.ask(first[::-1]).candidate_boards)
+    plain = boards[np.flatnonzero(oracle.table.safe.all(axis=1))[:4]]  # states that refuse nothing
+    memo.learn(plain, shield.ask(plain))
+    assert memo.predict(plain).shape == (0, *boards.shape[1:])
+    mixed = np.concatenate([plain[:2], first, plain[2:]])
+    assert len(shield.ask(mixed).candidate_boards) > 0
+    np.testing.assert_array_equal(memo.predict(mixed), shield.ask(mixed).candidate_boards)
     assert memo.predict(second) is None  # board 12 is new
     memo.learn(second, shield.ask(second))
     np.testing.assert_array_equal(memo.predict(second), shield.ask(second).candidate_boards)

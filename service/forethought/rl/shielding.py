@@ -354,25 +354,33 @@ class CandidateMemo:
         self._candidates: dict[bytes, NDArray[np.uint8]] = {}
 
     def predict(self, boards: NDArray[np.uint8]) -> NDArray[np.uint8] | None:
-        """The candidate boards of an answer on ``boards``, in its order; None if a state is new."""
+        """The candidate boards of an answer on ``boards``, in its order (a new array); None if a
+        state is new."""
         known = self._candidates
         parts = []
         for key in board_keys(boards):
             part = known.get(key)
             if part is None:
                 return None
-            parts.append(part)
+            if len(part):  # most states refuse nothing: no candidates to join
+                parts.append(part)
         return np.concatenate(parts) if parts else np.zeros((0, *boards.shape[1:]), dtype=np.uint8)
 
     def learn(self, boards: NDArray[np.uint8], answer: ShieldAnswer) -> None:
         """Remember each state's candidates from ``answer`` (an answer on ``boards``)."""
-        ends = np.searchsorted(answer.candidate_rows, np.arange(1, len(boards) + 1))
-        start = 0
         known = self._candidates
-        for key, end in zip(board_keys(boards), ends.tolist(), strict=True):
-            known.pop(key, None)  # re-inserted last: the newest
-            known[key] = answer.candidate_boards[start:end]
-            start = end
+        if not len(answer.candidate_rows):  # no state refuses: each gets the answer's empty array
+            empty = answer.candidate_boards
+            for key in board_keys(boards):
+                known.pop(key, None)  # re-inserted last: the newest
+                known[key] = empty
+        else:
+            ends = np.searchsorted(answer.candidate_rows, np.arange(1, len(boards) + 1))
+            start = 0
+            for key, end in zip(board_keys(boards), ends.tolist(), strict=True):
+                known.pop(key, None)
+                known[key] = answer.candidate_boards[start:end]
+                start = end
         while len(known) > self.capacity:
             del known[next(iter(known))]
 
