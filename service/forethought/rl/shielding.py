@@ -369,18 +369,15 @@ class CandidateMemo:
     def learn(self, boards: NDArray[np.uint8], answer: ShieldAnswer) -> None:
         """Remember each state's candidates from ``answer`` (an answer on ``boards``)."""
         known = self._candidates
-        if not len(answer.candidate_rows):  # no state refuses: each gets the answer's empty array
-            empty = answer.candidate_boards
-            for key in board_keys(boards):
-                known.pop(key, None)  # re-inserted last: the newest
-                known[key] = empty
-        else:
-            ends = np.searchsorted(answer.candidate_rows, np.arange(1, len(boards) + 1))
-            start = 0
-            for key, end in zip(board_keys(boards), ends.tolist(), strict=True):
-                known.pop(key, None)
-                known[key] = answer.candidate_boards[start:end]
-                start = end
+        if len(answer.candidate_rows):
+            ends = np.searchsorted(answer.candidate_rows, np.arange(1, len(boards) + 1)).tolist()
+        else:  # no state refuses (most answers): no search
+            ends = [0] * len(boards)
+        start = 0
+        for key, end in zip(board_keys(boards), ends, strict=True):
+            known.pop(key, None)  # re-inserted last: the newest
+            known[key] = answer.candidate_boards[start:end]
+            start = end
         while len(known) > self.capacity:
             del known[next(iter(known))]
 
