@@ -117,9 +117,9 @@ class ShieldAnswer:
         count, n_actions = self.allowed.shape
         if actions.shape != (count,):
             raise InvalidInputError("proposed", f"{count} actions", f"shape {actions.shape}")
+        if not _proposals_in_range(actions, n_actions):
+            raise InvalidInputError("proposed", f"actions in [0, {n_actions - 1}]", actions.tolist())
         if self.refuses_nothing:  # most of a learner's steps: every proposal goes through
-            if not _proposals_in_range(actions, n_actions):
-                raise InvalidInputError("proposed", f"actions in [0, {n_actions - 1}]", actions.tolist())
             executed = actions.copy() if actions is proposed else actions
             return Decision(executed, _no_fallback(count), self.no_safe, self.no_safe)
         fallback = np.empty(count, dtype=np.int64)
@@ -139,8 +139,6 @@ class ShieldAnswer:
         )
         if status == _BAD_VALUE:
             raise InvalidInputError("candidate_values", "finite values", "NaN or infinity")
-        if status == _BAD_ACTION:
-            raise InvalidInputError("proposed", f"actions in [0, {n_actions - 1}]", actions.tolist())
         return Decision(executed, fallback, intervened, self.no_safe & ~intervened)
 
 
@@ -203,7 +201,7 @@ def _no_fallback(count: int) -> NDArray[np.int64]:
     return fallback
 
 
-_BAD_VALUE, _BAD_ACTION = 1, 2
+_BAD_VALUE = 1
 _MISSING, _PLAIN, _REFUSING = 0, 1, 2
 
 
@@ -243,12 +241,10 @@ def _decide_kernel(
     executed: NDArray[np.int64],
     intervened: NDArray[np.bool_],
 ) -> int:
-    """Fills ``fallback``, ``executed`` and ``intervened`` (see :meth:`ShieldAnswer.decide`);
-    returns 0, or why not: a value that is not finite, a proposal outside the actions."""
+    """Fills ``fallback``, ``executed`` and ``intervened`` (see :meth:`ShieldAnswer.decide`) for
+    proposals already checked (:func:`_proposals_in_range`); returns 0, or ``_BAD_VALUE`` for a
+    value that is not finite."""
     count, n_actions = allowed.shape
-    for i in range(count):
-        if proposed[i] < 0 or proposed[i] >= n_actions:
-            return _BAD_ACTION
     best = np.empty(count)
     found = np.zeros(count, dtype=np.bool_)
     for i in range(count):
