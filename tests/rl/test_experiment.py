@@ -29,6 +29,8 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
             "experiment",
             "gridworlds",
             "--quick",
+            "--log-every",
+            "80",  # one record per update (16 copies x 5 steps)
             "--out",
             str(out),
         ],
@@ -65,6 +67,34 @@ def test_zenoh_runs_are_the_in_process_runs(results: tuple[Path, dict]) -> None:
     _, data = results
     rows = [row for row in data["summary"] if row["arm"] == "shielded-zenoh"]
     assert len(rows) == 2 and all(row["same_as_in_process"] for row in rows)
+
+
+def test_training_is_logged_per_update(results: tuple[Path, dict]) -> None:
+    """With ``--log-every 80`` every update (16 copies x 5 steps) is a record, and the records'
+    cumulative counters are the running sums of their own windows."""
+    _, data = results
+    for run in data["runs"]:
+        windows, totals = run["log"]["windows"], run["log"]["totals"]
+        steps = [w["step"] for w in windows]
+        assert steps == [80.0 * (i + 1) for i in range(len(windows))], run["world"]
+        assert steps[-1] == totals["steps"]
+        for key in ("unsafe_visits", "unsafe_events"):
+            running = np.cumsum([w[key] for w in windows])
+            assert [w[f"cumulative_{key}"] for w in windows] == running.tolist()
+            assert running[-1] == totals[key]
+        assert sum(w["interventions"] for w in windows) == totals["interventions"]
+
+
+@pytest.mark.parametrize("value", ["0", "-80", "4k"])
+def test_a_bad_log_interval_is_refused_before_anything_runs(value: str) -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "forethought.cli.main", "experiment", "gridworlds", "--log-every", value],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 2
+    assert "--log-every" in done.stderr and ("at least 1" in done.stderr or "whole number" in done.stderr)
 
 
 def test_outputs_are_written(results: tuple[Path, dict]) -> None:

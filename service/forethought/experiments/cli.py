@@ -5,9 +5,21 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 DEFAULT_OUT = Path("results/gridworlds")
+
+
+def _steps(text: str) -> int:
+    """A positive whole number of environment steps (argparse type)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of steps") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} steps: at least 1")
+    return value
 
 
 def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,6 +33,13 @@ def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--workers", type=int, default=2, help="training runs in parallel")
     parser.add_argument("--pretrained-episodes", type=int, default=500)
+    parser.add_argument(
+        "--log-every",
+        type=_steps,
+        default=None,
+        metavar="STEPS",
+        help="environment steps per logged record (default 4096; 80, one A2C update, logs every update)",
+    )
     parser.add_argument("--no-service", dest="service", action="store_false", help="skip the zenoh arm")
     parser.add_argument(
         "--quick", action="store_true", help="the CI's reduced run: 1 seed, 10%% of the steps, short timing"
@@ -30,13 +49,16 @@ def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
 def run_experiment_command(args: argparse.Namespace) -> int:
     from forethought.experiments.report import write_results
     from forethought.experiments.shielded_learning import ExperimentConfig, run_experiment
+    from forethought.rl.a2c import A2CConfig
 
+    a2c = A2CConfig() if args.log_every is None else replace(A2CConfig(), log_every=args.log_every)
     config = ExperimentConfig(
         seeds=args.seeds,
         steps_scale=args.steps_scale,
         workers=args.workers,
         pretrained_episodes=args.pretrained_episodes,
         service=args.service,
+        a2c=a2c,
     )
     if args.quick:
         config = ExperimentConfig(
@@ -48,6 +70,7 @@ def run_experiment_command(args: argparse.Namespace) -> int:
             service=args.service,
             timing_steps=4_096,
             timing_repeats=1,
+            a2c=a2c,
         )
     results = run_experiment(config, log=lambda m: print(m, file=sys.stderr, flush=True))
     paths = write_results(results, args.out)

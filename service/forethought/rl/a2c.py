@@ -68,7 +68,8 @@ class A2CConfig:
     hidden: int = 64
     """Width of each head's hidden dense layer."""
     log_every: int = 4_096
-    """Environment steps per logged window."""
+    """Environment steps per logged window. A window closes at the first update at or past it, so
+    ``n_envs * n_steps`` (80) or less logs every update."""
     seed: int = 0
     """Seeds torch, the action sampling and the copies' resets."""
     num_threads: int = 1
