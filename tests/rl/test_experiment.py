@@ -85,16 +85,26 @@ def test_training_is_logged_per_update(results: tuple[Path, dict]) -> None:
         assert sum(w["interventions"] for w in windows) == totals["interventions"]
 
 
-@pytest.mark.parametrize("value", ["0", "-80", "4k"])
-def test_a_bad_log_interval_is_refused_before_anything_runs(value: str) -> None:
+@pytest.mark.parametrize(
+    ("option", "value"),
+    [
+        ("--log-every", "0"),
+        ("--log-every", "-80"),
+        ("--log-every", "4k"),
+        ("--seeds", "0"),
+        ("--workers", "0"),
+        ("--pretrained-episodes", "0"),
+    ],
+)
+def test_a_bad_count_is_refused_before_anything_runs(option: str, value: str) -> None:
     done = subprocess.run(
-        [sys.executable, "-m", "forethought.cli.main", "experiment", "gridworlds", "--log-every", value],
+        [sys.executable, "-m", "forethought.cli.main", "experiment", "gridworlds", option, value],
         capture_output=True,
         text=True,
         timeout=120,
     )
     assert done.returncode == 2
-    assert "--log-every" in done.stderr and ("at least 1" in done.stderr or "whole number" in done.stderr)
+    assert option in done.stderr and ("at least 1" in done.stderr or "not a whole number" in done.stderr)
 
 
 def test_outputs_are_written(results: tuple[Path, dict]) -> None:

@@ -11,14 +11,14 @@ from pathlib import Path
 DEFAULT_OUT = Path("results/gridworlds")
 
 
-def _steps(text: str) -> int:
-    """A positive whole number of environment steps (argparse type)."""
+def _count(text: str) -> int:
+    """A whole number of at least 1 (argparse type): seeds, workers, episodes, steps."""
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of steps") from None
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
     if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} steps: at least 1")
+        raise argparse.ArgumentTypeError(f"{value}: at least 1")
     return value
 
 
@@ -27,15 +27,15 @@ def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", type=Path, default=DEFAULT_OUT, help="output folder (default results/gridworlds)"
     )
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--seeds", type=_count, default=3)
     parser.add_argument(
         "--steps-scale", type=float, default=1.0, help="multiply every world's training steps"
     )
-    parser.add_argument("--workers", type=int, default=2, help="training runs in parallel")
-    parser.add_argument("--pretrained-episodes", type=int, default=500)
+    parser.add_argument("--workers", type=_count, default=2, help="training runs in parallel")
+    parser.add_argument("--pretrained-episodes", type=_count, default=500)
     parser.add_argument(
         "--log-every",
-        type=_steps,
+        type=_count,
         default=None,
         metavar="STEPS",
         help="environment steps per logged record (default 4096; 80, one A2C update, logs every update)",
