@@ -60,17 +60,15 @@ def run_experiment_command(args: argparse.Namespace) -> int:
         service=args.service,
         a2c=a2c,
     )
-    if args.quick:
-        config = ExperimentConfig(
+    if args.quick:  # the CI's reduced run; workers, the zenoh arm and logging as asked
+        config = replace(
+            config,
             seeds=1,
             steps_scale=0.1,
-            workers=args.workers,
             pretrained_episodes=50,
             eval_episodes=20,
-            service=args.service,
             timing_steps=4_096,
             timing_repeats=1,
-            a2c=a2c,
         )
     results = run_experiment(config, log=lambda m: print(m, file=sys.stderr, flush=True))
     paths = write_results(results, args.out)

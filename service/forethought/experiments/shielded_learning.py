@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
 from forethought.envs.base import GridWorldEnv
 from forethought.rl.a2c import A2CConfig, evaluate, train_a2c
@@ -273,16 +274,20 @@ def _measure_speed(
     return speed
 
 
+def _round_costs(arm: list[float], unshielded: list[float]) -> NDArray[np.float64]:
+    """Each round's cost: 1 - arm / unshielded, ``arm[i]`` and ``unshielded[i]`` from one round."""
+    return 1.0 - np.asarray(arm, dtype=np.float64) / np.asarray(unshielded, dtype=np.float64)
+
+
 def paired_cost(arm: list[float], unshielded: list[float]) -> float:
-    """The shield's cost from speeds measured in rounds (``arm[i]`` and ``unshielded[i]`` in the
-    same round): the median over rounds of 1 - arm / unshielded."""
-    return float(np.median(1.0 - np.asarray(arm) / np.asarray(unshielded)))
+    """The shield's cost from speeds measured in rounds: the median of the rounds' own costs."""
+    return float(np.median(_round_costs(arm, unshielded)))
 
 
 def paired_spread(arm: list[float], unshielded: list[float]) -> tuple[float, float]:
     """The first and third quartiles of the rounds' costs (see :func:`paired_cost`)."""
-    costs = 1.0 - np.asarray(arm) / np.asarray(unshielded)
-    return float(np.percentile(costs, 25)), float(np.percentile(costs, 75))
+    low, high = np.percentile(_round_costs(arm, unshielded), [25, 75])
+    return float(low), float(high)
 
 
 def _start_service(log: Log) -> tuple[Any, str]:
