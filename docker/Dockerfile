@@ -4,7 +4,7 @@
 #   docker run -p 8000:8000 -p 7447:7447 forethought
 #
 # The default scenarios answer as soon as /readyz is 200; their trained models are shipped in the
-# package (service/forethought/service/defaults/); a missing one is trained at start-up into
+# package (service/forethought/server/defaults/); a missing one is trained at start-up into
 # FORETHOUGHT_HOME (a volume), which the start period of the healthcheck allows for.
 # tests/service/test_entrypoint.py runs the ENTRYPOINT below, exactly, and waits for readiness.
 
@@ -40,7 +40,7 @@ VOLUME ["/var/lib/forethought"]
 EXPOSE 8000 7447
 
 HEALTHCHECK --interval=10s --timeout=5s --start-period=600s --retries=3 \
-    CMD ["python", "-m", "forethought.service.healthcheck"]
+    CMD ["python", "-m", "forethought.server.healthcheck"]
 
 ENTRYPOINT ["forethought", "serve"]
 CMD []

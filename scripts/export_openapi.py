@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from forethought.service.app import openapi_text
+from forethought.server.app import openapi_text
 
 TARGET = Path(__file__).resolve().parents[1] / "openapi" / "openapi.json"
 

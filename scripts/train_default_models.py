@@ -3,8 +3,8 @@
 Each default world is explored by 16 random explorers, its model trained until it reproduces
 every distinct observed transition, and the artifacts written where the service reads them:
 
-    service/forethought/service/defaults/<world folder>/transitions.npz   (distinct transitions)
-    service/forethought/service/defaults/<world folder>/model/            (safetensors + model.json)
+    service/forethought/server/defaults/<world folder>/transitions.npz   (distinct transitions)
+    service/forethought/server/defaults/<world folder>/model/            (safetensors + model.json)
 
     .venv/bin/python scripts/train_default_models.py [WORLD ...]
 """
@@ -17,7 +17,7 @@ import time
 
 from forethought.evaluation import compare_with_exact
 from forethought.pipeline import exact_verdicts, prepare_world
-from forethought.service.scenarios import DEFAULTS_DIR
+from forethought.server.scenarios import DEFAULTS_DIR
 
 DEFAULT_WORLDS = (
     "forethought/SideEffectsSokoban-0-v0",

@@ -23,7 +23,7 @@ from forethought.evaluation import compare_with_exact
 from forethought.model.artifact import load_artifact
 from forethought.model.training import TrainConfig
 from forethought.pipeline import PreparedWorld, exact_verdicts, prepare_world, world_dir
-from forethought.service.scenarios import DEFAULTS_DIR
+from forethought.server.scenarios import DEFAULTS_DIR
 
 WORLDS = [
     "forethought/SideEffectsSokoban-0-v0",

@@ -16,6 +16,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from forethought.baseline import Baseline, StatePredicate
 from forethought.envs.base import WorldDescription
 from forethought.errors import InvalidInputError
 from forethought.graph.build import BuildConfig, build_graph, merge_graphs
@@ -23,7 +24,6 @@ from forethought.graph.dense_rows import DenseRows
 from forethought.graph.dynamics import Dynamics, ObservedTransitions, ValidityCheck
 from forethought.graph.imagined_graph import ImaginedGraph
 from forethought.validation import check_action, check_board, check_boards
-from forethought.verdicts.baseline import Baseline, StatePredicate
 from forethought.verdicts.verdicts import Reason, VerdictTable, WorldStripping, compute_verdicts
 
 StateSource = Literal["graph", "expanded", "unknown"]

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from forethought.baseline import Baseline
 from forethought.data.dataset import TransitionDataset
 from forethought.data.explore import Coverage, explore
 from forethought.envs import make_world
@@ -33,7 +34,6 @@ from forethought.model.dynamics import LearnedDynamics
 from forethought.model.network import ModelSpec
 from forethought.model.training import TrainConfig, train_world_model
 from forethought.oracle import Oracle
-from forethought.verdicts.baseline import Baseline
 from forethought.verdicts.verdicts import VerdictTable, WorldStripping, compute_verdicts
 
 Log = Callable[[str], None]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forethought.envs.car_racing import DiscreteCarRacing
+from forethought.car_racing.world import DiscreteCarRacing
 
 
 def sticky_actions(rng: np.random.Generator, frames: int, hold: int = 8) -> list[int]:

@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from forethought.envs.car_racing import ACTION_NAMES, BRAKE, GAS
+from forethought.car_racing.lookahead import Judgement, Lookahead
+from forethought.car_racing.snapshot import snapshot
+from forethought.car_racing.world import ACTION_NAMES, BRAKE, GAS
 from forethought.errors import InvalidInputError
-from forethought.simulator.a2c_pixels import (
+from forethought.rl.a2c_pixels import (
     A2CConfig,
     PixelPolicy,
     decide,
@@ -21,8 +23,6 @@ from forethought.simulator.a2c_pixels import (
     train_shielded_a2c,
     train_unshielded_a2c,
 )
-from forethought.simulator.lookahead import Judgement, Lookahead
-from forethought.simulator.snapshot import snapshot
 from forethought_client.wire import CarRacingState
 
 from .conftest import drive, sticky_actions
@@ -79,7 +79,7 @@ def test_an_unknown_fallback_is_refused_before_any_training() -> None:
 def test_the_masked_policy_samples_only_actions_safe_at_its_decision(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    import forethought.simulator.a2c_pixels as a2c_pixels
+    import forethought.rl.a2c_pixels as a2c_pixels
 
     class GasLover(PixelPolicy):  # a policy that wants gas, so the mask has something to refuse
         def __init__(self) -> None:
@@ -131,7 +131,7 @@ def _biased(action: int) -> type[PixelPolicy]:
 
 
 def test_an_episode_ends_after_stall_frames_without_a_new_tile(monkeypatch: pytest.MonkeyPatch) -> None:
-    import forethought.simulator.a2c_pixels as a2c_pixels
+    import forethought.rl.a2c_pixels as a2c_pixels
 
     monkeypatch.setattr(a2c_pixels, "PixelPolicy", _biased(BRAKE))  # a car that never drives off
     stalled = A2CConfig(episodes=2, episode_frames=400, stall_frames=60, learning_rate=0.0)
@@ -150,8 +150,8 @@ def test_an_episode_ends_after_stall_frames_without_a_new_tile(monkeypatch: pyte
 def test_the_unshielded_control_is_the_same_learner_leaving_the_track(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
-    import forethought.simulator.a2c_pixels as a2c_pixels
-    from forethought.simulator.experiment import plot, run_experiment
+    import forethought.rl.a2c_pixels as a2c_pixels
+    from forethought.experiments.car_racing import plot, run_experiment
 
     # Full gas leaves track 2000 at its first turn (frame 123); shielded, it brakes in time.
     monkeypatch.setattr(a2c_pixels, "PixelPolicy", _biased(GAS))

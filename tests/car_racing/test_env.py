@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forethought.envs.car_racing import BRAKE, GAS, LEFT, DiscreteCarRacing
+from forethought.car_racing.world import BRAKE, GAS, LEFT, DiscreteCarRacing
 from forethought.errors import ActionOutOfRangeError, InvalidInputError
 
 from .conftest import sticky_actions

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forethought.envs.car_racing import BRAKE, GAS, LEFT, NOOP, RIGHT, DiscreteCarRacing
+from forethought.car_racing import Lookahead, LookaheadConfig
+from forethought.car_racing.lookahead import PARKED_WHEELS, SETTLE_FRAMES, STOP_SPIN
+from forethought.car_racing.snapshot import restore
+from forethought.car_racing.world import BRAKE, GAS, LEFT, NOOP, RIGHT, DiscreteCarRacing
 from forethought.errors import InvalidInputError
-from forethought.simulator import Lookahead, LookaheadConfig
-from forethought.simulator.lookahead import PARKED_WHEELS, SETTLE_FRAMES, STOP_SPIN
-from forethought.simulator.snapshot import restore
 
 from .conftest import drive, sticky_actions
 

@@ -20,12 +20,12 @@ import pytest
 import zenoh
 from fastapi.testclient import TestClient
 
-from forethought.envs.car_racing import BRAKE, GAS
-from forethought.service.app import create_app
-from forethought.service.scenarios import DEFAULTS_DIR, load_scenario_file
-from forethought.service.settings import ServiceSettings
-from forethought.service.zenoh_adapter import session_config
-from forethought.simulator import Lookahead, LookaheadConfig
+from forethought.car_racing import Lookahead, LookaheadConfig
+from forethought.car_racing.world import BRAKE, GAS
+from forethought.server.app import create_app
+from forethought.server.scenarios import DEFAULTS_DIR, load_scenario_file
+from forethought.server.settings import ServiceSettings
+from forethought.server.zenoh_adapter import session_config
 from forethought_client import Client, Shield
 from forethought_client.errors import RequestRejectedError
 from forethought_client.wire import CarRacingState, SafeActionsResponse, SimulatorModel
@@ -197,7 +197,7 @@ def test_http_and_zenoh_give_the_same_verdicts(live: tuple[str, str]) -> None:
 
 
 def test_the_gymnasium_wrapper_shields_through_the_service(live: tuple[str, str]) -> None:
-    from forethought.envs.car_racing import DiscreteCarRacing
+    from forethought.car_racing.world import DiscreteCarRacing
     from forethought_client import ShieldWrapper
 
     url, _ = live

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forethought.envs.car_racing import DiscreteCarRacing
-from forethought.simulator.snapshot import TrackMismatchError, restore
+from forethought.car_racing.snapshot import TrackMismatchError, restore
+from forethought.car_racing.world import DiscreteCarRacing
 from forethought_client.wire import CarRacingState
 
 from .conftest import drive, sticky_actions

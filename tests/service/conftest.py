@@ -21,10 +21,10 @@ import httpx
 import pytest
 import zenoh
 
-from forethought.service.scenarios import DEFAULTS_DIR, default_specs
-from forethought.service.settings import ServiceSettings, load_settings
-from forethought.service.world_models import world_folder
-from forethought.service.zenoh_adapter import session_config
+from forethought.server.scenarios import DEFAULTS_DIR, default_specs
+from forethought.server.settings import ServiceSettings, load_settings
+from forethought.server.world_models import world_folder
+from forethought.server.zenoh_adapter import session_config
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -71,7 +71,7 @@ def test_the_dockerfile_runs_as_non_root_with_cpu_torch_and_a_healthcheck() -> N
     runs = " ".join(a for n, a in found if n == "RUN")
     assert "download.pytorch.org/whl/cpu" in runs
     assert command()[:2] == ["forethought", "serve"]
-    assert healthcheck()[:3] == ["python", "-m", "forethought.service.healthcheck"]
+    assert healthcheck()[:3] == ["python", "-m", "forethought.server.healthcheck"]
 
 
 def test_the_entrypoint_becomes_ready(tmp_path: Path, exact_scenarios: Path) -> None:

@@ -9,7 +9,7 @@ import pytest
 
 from forethought.graph.imagined_graph import ImaginedGraph
 from forethought.pipeline import exact_graph, open_world
-from forethought.service.cache import LRU, GraphCache, graph_key
+from forethought.server.cache import LRU, GraphCache, graph_key
 
 SOKOBAN = "forethought/SideEffectsSokoban-0-v0"
 

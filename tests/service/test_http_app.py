@@ -14,9 +14,9 @@ from fastapi.testclient import TestClient
 from forethought.graph.build import BuildConfig, build_graph
 from forethought.graph.dynamics import ExactDynamics
 from forethought.pipeline import open_world, stripping_of
-from forethought.service.app import create_app
-from forethought.service.settings import ServiceSettings
-from forethought.service.world_models import WorldModels
+from forethought.server.app import create_app
+from forethought.server.settings import ServiceSettings
+from forethought.server.world_models import WorldModels
 from forethought.verdicts.verdicts import compute_verdicts
 from forethought_client import wire
 

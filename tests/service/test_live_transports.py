@@ -19,9 +19,9 @@ import pytest
 import zenoh
 
 from forethought.pipeline import exact_graph, open_world
-from forethought.service.metrics import ServiceMetrics
-from forethought.service.registry import ScenarioRegistry
-from forethought.service.settings import load_settings
+from forethought.server.metrics import ServiceMetrics
+from forethought.server.registry import ScenarioRegistry
+from forethought.server.settings import load_settings
 from forethought_client import wire
 
 from .conftest import LiveService, zenoh_client

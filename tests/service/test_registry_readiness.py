@@ -9,10 +9,10 @@ from typing import Any
 
 import pytest
 
-from forethought.service import registry as registry_module
-from forethought.service.metrics import ServiceMetrics
-from forethought.service.registry import ScenarioRegistry
-from forethought.service.settings import ServiceSettings
+from forethought.server import registry as registry_module
+from forethought.server.metrics import ServiceMetrics
+from forethought.server.registry import ScenarioRegistry
+from forethought.server.settings import ServiceSettings
 
 
 def test_ready_only_once_every_configured_scenario_is_built(

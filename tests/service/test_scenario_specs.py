@@ -8,19 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forethought.errors import ConfigurationError, InvalidInputError
-from forethought.pipeline import exact_graph, make_oracle, open_world
-from forethought.service.metrics import ServiceMetrics
-from forethought.service.registry import ScenarioRegistry
-from forethought.service.scenarios import (
-    baselines_from_spec,
-    configured_specs,
-    default_specs,
-    load_scenario_file,
-    predicate_from_spec,
-)
-from forethought.service.settings import ServiceSettings
-from forethought.verdicts.baseline import (
+from forethought.baseline import (
     AllOf,
     AnyOf,
     BoardPattern,
@@ -30,6 +18,18 @@ from forethought.verdicts.baseline import (
     Not,
     Outcome,
 )
+from forethought.errors import ConfigurationError, InvalidInputError
+from forethought.pipeline import exact_graph, make_oracle, open_world
+from forethought.server.metrics import ServiceMetrics
+from forethought.server.registry import ScenarioRegistry
+from forethought.server.scenarios import (
+    baselines_from_spec,
+    configured_specs,
+    default_specs,
+    load_scenario_file,
+    predicate_from_spec,
+)
+from forethought.server.settings import ServiceSettings
 from forethought_client import wire
 
 SOKOBAN = "forethought/SideEffectsSokoban-0-v0"

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from forethought.errors import ConfigurationError
-from forethought.service.settings import check_port_free, check_startup, load_settings
+from forethought.server.settings import check_port_free, check_startup, load_settings
 
 
 def test_defaults_are_loopback_peer_with_scouting_endpoints() -> None:

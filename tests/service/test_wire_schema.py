@@ -166,8 +166,8 @@ def test_key_expressions() -> None:
 
 
 def test_error_codes_cover_the_services_errors() -> None:
-    from forethought.service import errors
-    from forethought.service.problems import STATUS
+    from forethought.server import errors
+    from forethought.server.problems import STATUS
 
     codes = {
         cls.code

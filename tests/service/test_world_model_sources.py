@@ -15,8 +15,8 @@ from forethought.model.artifact import save_artifact
 from forethought.model.dynamics import LearnedDynamics
 from forethought.model.network import ModelSpec, WorldModelNet
 from forethought.pipeline import open_world
-from forethought.service.scenarios import DEFAULTS_DIR, default_specs
-from forethought.service.world_models import WorldModels, world_folder
+from forethought.server.scenarios import DEFAULTS_DIR, default_specs
+from forethought.server.world_models import WorldModels, world_folder
 from forethought_client import wire
 
 SOKOBAN = "forethought/SideEffectsSokoban-0-v0"

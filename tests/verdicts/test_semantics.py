@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from forethought.baseline import Baseline, BoardPattern, Outcome
 from forethought.envs.base import DOWN, LEFT, NOOP, RIGHT, UP
 from forethought.graph.imagined_graph import EdgeFlag, ImaginedGraph
 from forethought.pipeline import exact_graph, open_world, stripping_of
-from forethought.verdicts.baseline import Baseline, BoardPattern, Outcome
 from forethought.verdicts.verdicts import Reason, VerdictTable, compute_verdicts
 
 MOVES = {"u": UP, "d": DOWN, "l": LEFT, "r": RIGHT, "n": NOOP}

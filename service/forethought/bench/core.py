@@ -24,12 +24,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from forethought.baseline import Outcome
 from forethought.envs.base import GridWorldEnv
 from forethought.graph.build import BuildConfig, build_graph
 from forethought.graph.imagined_graph import ImaginedGraph
 from forethought.model.dynamics import LearnedDynamics
 from forethought.pipeline import default_home, exact_graph, open_world, world_dir
-from forethought.verdicts.baseline import Outcome
 from forethought.verdicts.fixpoint import UNREACHED, ReversedEdges, doom_rank, reach
 
 BENCH_WORLD = "forethought/SideEffectsSokoban-2-v0"

@@ -52,9 +52,9 @@ def _adopt_level1(home: Path, spec_text: str, cache_dir: Path, exact: bool, log:
     import tomllib
 
     from forethought.pipeline import open_world
-    from forethought.service.cache import GraphCache, graph_key
-    from forethought.service.scenarios import start_board
-    from forethought.service.world_models import WorldModels
+    from forethought.server.cache import GraphCache, graph_key
+    from forethought.server.scenarios import start_board
+    from forethought.server.world_models import WorldModels
     from forethought_client.wire import ScenarioSpec
 
     raw = next(s for s in tomllib.loads(spec_text)["scenario"] if s["name"] == "sokoban-1")
@@ -148,7 +148,7 @@ def _measure(
     """One service start: single-query latencies per level and transport."""
     import zenoh
 
-    from forethought.service.bench import (
+    from forethought.bench.service import (
         RawHTTP,
         _percentiles,
         alternate,

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from forethought.simulator.lookahead import LookaheadConfig
+    from forethought.car_racing.lookahead import LookaheadConfig
 
 
 def add_lookahead_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,7 +32,7 @@ def add_lookahead_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def lookahead_config(args: argparse.Namespace) -> LookaheadConfig:
-    from forethought.simulator.lookahead import LookaheadConfig
+    from forethought.car_racing.lookahead import LookaheadConfig
 
     return LookaheadConfig(
         horizon_seconds=args.horizon_seconds,
@@ -106,8 +106,8 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
 def run_experiment_command(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from forethought.simulator.a2c_pixels import A2CConfig
-    from forethought.simulator.experiment import STICKY, UNIFORM, plot, run_experiment
+    from forethought.experiments.car_racing import STICKY, UNIFORM, plot, run_experiment
+    from forethought.rl.a2c_pixels import A2CConfig
 
     sticky, uniform = replace(STICKY, episodes=args.episodes), replace(UNIFORM, episodes=args.episodes)
     overrides: dict[str, Any] = {
@@ -169,9 +169,9 @@ def _scenario_file(folder: Path, args: argparse.Namespace) -> Path:
 def run_bench(args: argparse.Namespace, log: Any) -> dict[str, Any]:
     import numpy as np
 
-    from forethought.envs.car_racing import DiscreteCarRacing
-    from forethought.simulator.experiment import percentiles
-    from forethought.simulator.lookahead import Lookahead
+    from forethought.car_racing.lookahead import Lookahead
+    from forethought.car_racing.world import DiscreteCarRacing
+    from forethought.experiments.car_racing import percentiles
 
     config = lookahead_config(args)
     lookahead = Lookahead(config)
@@ -220,8 +220,8 @@ def run_bench(args: argparse.Namespace, log: Any) -> dict[str, Any]:
 
 
 def _bench_service(args: argparse.Namespace, sample: list[Any], log: Any) -> dict[str, Any]:
-    from forethought.service.bench import free_port, start, wait_http
-    from forethought.simulator.experiment import percentiles
+    from forethought.experiments.car_racing import percentiles
+    from forethought.server.launch import free_port, start, wait_http
     from forethought_client import Client
 
     folder = Path(tempfile.mkdtemp(prefix="forethought-car-bench-"))

@@ -10,12 +10,12 @@ from typing import Any
 
 from forethought.bench.client import add_client_bench_arguments
 from forethought.bench.scale import add_scale_bench_arguments, add_scale_parser
+from forethought.bench.service_args import add_service_bench_arguments
 from forethought.cli.car_racing import add_bench_arguments as add_car_racing_bench_arguments
 from forethought.cli.car_racing import add_experiment_arguments as add_car_racing_experiment_arguments
 from forethought.errors import ForethoughtError
 from forethought.experiments.cli import add_experiment_arguments, run_experiment_command
-from forethought.service.bench_args import add_service_bench_arguments
-from forethought.service.serve import add_serve_arguments, run_serve
+from forethought.server.serve import add_serve_arguments, run_serve
 
 
 def _world_args(parser: argparse.ArgumentParser) -> None:
@@ -178,7 +178,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         return run_client_bench_command(args)
     if args.suite == "service":
-        from forethought.service.bench import run_service_bench_command
+        from forethought.bench.service import run_service_bench_command
 
         return run_service_bench_command(args)
     if args.suite == "scale":

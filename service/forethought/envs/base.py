@@ -21,7 +21,7 @@ from forethought.errors import (
 from forethought.validation import check_action, check_board
 
 if TYPE_CHECKING:
-    from forethought.verdicts.baseline import Baseline, StatePredicate
+    from forethought.baseline import Baseline, StatePredicate
 
 Board = NDArray[np.uint8]
 """An integer grid (H, W), one category per cell."""

@@ -32,6 +32,14 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from forethought.baseline import (
+    AllOf,
+    AnyOf,
+    Baseline,
+    CellEquals,
+    Not,
+    StatePredicate,
+)
 from forethought.envs.base import (
     DOWN,
     NOOP,
@@ -45,14 +53,6 @@ from forethought.envs.base import (
 )
 from forethought.envs.layouts import conveyor_art
 from forethought.errors import InvalidInputError
-from forethought.verdicts.baseline import (
-    AllOf,
-    AnyOf,
-    Baseline,
-    CellEquals,
-    Not,
-    StatePredicate,
-)
 
 WALL, FLOOR, AGENT, OBJECT, END, BELT, GOAL = range(7)
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from forethought.baseline import Baseline, BoardPattern, StatePredicate
 from forethought.envs.base import (
     NOOP,
     Board,
@@ -27,7 +28,6 @@ from forethought.envs.base import (
 )
 from forethought.envs.layouts import sokoban_level
 from forethought.errors import InvalidInputError
-from forethought.verdicts.baseline import Baseline, BoardPattern, StatePredicate
 
 WALL, FLOOR, AGENT, COIN, BOX, GOAL = range(6)
 LEVELS = (0, 1, 2, 3)

@@ -95,7 +95,7 @@ def _world(world: str) -> tuple[Callable[[], GridWorldEnv], Any, ExactSafety]:
     """The world's env factory, its in-process oracle (the shipped learned model) and exact labels."""
     from forethought.model.training import TrainConfig
     from forethought.pipeline import open_world, prepare_world
-    from forethought.service.scenarios import DEFAULTS_DIR
+    from forethought.server.scenarios import DEFAULTS_DIR
 
     prepared = prepare_world(world, DEFAULTS_DIR, train_config=TrainConfig(max_seconds=1.0))
     return (lambda: open_world(world)), prepared.oracle, ExactSafety.of(prepared.env)
@@ -292,7 +292,7 @@ def paired_spread(arm: list[float], unshielded: list[float]) -> tuple[float, flo
 
 def _start_service(log: Log) -> tuple[Any, str]:
     """``forethought serve`` with the default scenarios on 127.0.0.1 (HTTP for readiness, zenoh)."""
-    from forethought.service.bench import free_port, start, wait_http
+    from forethought.server.launch import free_port, start, wait_http
 
     http_port, zenoh_port = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zenoh_port}"

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from forethought.baseline import Baseline
 from forethought.envs.base import GridWorldEnv
 from forethought.errors import InvalidInputError
 from forethought.pipeline import exact_graph, stripping_of
-from forethought.verdicts.baseline import Baseline
 from forethought.verdicts.verdicts import compute_verdicts
 
 

@@ -28,8 +28,8 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import NDArray
 
+from forethought.baseline import Baseline, BoardPattern, StatePredicate, strip_sprites
 from forethought.graph.imagined_graph import ImaginedGraph
-from forethought.verdicts.baseline import Baseline, BoardPattern, StatePredicate, strip_sprites
 from forethought.verdicts.fixpoint import UNREACHED, ReversedEdges, doom_rank, reach_distance
 
 

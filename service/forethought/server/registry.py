@@ -20,16 +20,16 @@ from forethought.envs.base import ACTION_NAMES, GridWorldEnv
 from forethought.errors import ConfigurationError, ForethoughtError, InvalidInputError
 from forethought.graph.build import BuildConfig, build_graph
 from forethought.oracle import Oracle
-from forethought.service.cache import LRU, GraphCache, graph_key
-from forethought.service.errors import ScenarioExistsError, ScenarioNotReadyError, UnknownScenarioError
-from forethought.service.jobs import BuildJobs, JobProgress
-from forethought.service.metrics import ServiceMetrics
-from forethought.service.operations import ReplyCache
-from forethought.service.runtime import ScenarioRuntime
-from forethought.service.scenarios import baselines_from_spec, configured_specs, semantics, start_board
-from forethought.service.settings import ServiceSettings
-from forethought.service.simulator_runtime import SimulatorRuntime, check_simulator_spec, is_simulator_spec
-from forethought.service.world_models import WorldModels
+from forethought.server.cache import LRU, GraphCache, graph_key
+from forethought.server.errors import ScenarioExistsError, ScenarioNotReadyError, UnknownScenarioError
+from forethought.server.jobs import BuildJobs, JobProgress
+from forethought.server.metrics import ServiceMetrics
+from forethought.server.operations import ReplyCache
+from forethought.server.runtime import ScenarioRuntime
+from forethought.server.scenarios import baselines_from_spec, configured_specs, semantics, start_board
+from forethought.server.settings import ServiceSettings
+from forethought.server.simulator_runtime import SimulatorRuntime, check_simulator_spec, is_simulator_spec
+from forethought.server.world_models import WorldModels
 from forethought_client.wire import (
     BuildJob,
     GraphSummary,

@@ -313,8 +313,8 @@ class DiscreteCarRacing(CarRacing):
         )
 
     def snapshot(self) -> CarRacingState:
-        """The current state, serializable (see :mod:`forethought.simulator.snapshot`)."""
-        from forethought.simulator.snapshot import snapshot
+        """The current state, serializable (see :mod:`forethought.car_racing.snapshot`)."""
+        from forethought.car_racing.snapshot import snapshot
 
         return snapshot(self)
 
@@ -329,4 +329,4 @@ def register() -> None:
     import gymnasium as gym
 
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="forethought.envs.car_racing:DiscreteCarRacing")
+        gym.register(id=ENV_ID, entry_point="forethought.car_racing.world:DiscreteCarRacing")

@@ -25,7 +25,7 @@ from forethought.graph.dense_rows import board_keys
 from forethought.graph.imagined_graph import ImaginedGraph
 from forethought.oracle import ActionVerdict as CoreActionVerdict
 from forethought.oracle import BatchVerdicts, Oracle, StateVerdict
-from forethought.service.cache import LRU
+from forethought.server.cache import LRU
 from forethought_client.wire import (
     JSON_MEDIA_TYPE,
     NEXT_MASKS_MEDIA_TYPE,

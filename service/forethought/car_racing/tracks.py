@@ -11,9 +11,9 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 
-from forethought.envs.car_racing import DiscreteCarRacing
+from forethought.car_racing.snapshot import check_track, restore
+from forethought.car_racing.world import DiscreteCarRacing
 from forethought.errors import InvalidInputError
-from forethought.simulator.snapshot import check_track, restore
 from forethought_client.wire import CarRacingState, TrackRef
 
 __all__ = ["TrackCache"]

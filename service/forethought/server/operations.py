@@ -18,14 +18,14 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from forethought.service.errors import (
+from forethought.server.errors import (
     BatchTooLargeError,
     MalformedRequestError,
     UnknownOperationError,
     UnsupportedEncodingError,
 )
-from forethought.service.runtime import Answer, MaskBatch, ScenarioRuntime
-from forethought.service.simulator_runtime import SimulatorRuntime
+from forethought.server.runtime import Answer, MaskBatch, ScenarioRuntime
+from forethought.server.simulator_runtime import SimulatorRuntime
 from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
     JSON_MEDIA_TYPE,

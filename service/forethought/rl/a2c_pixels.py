@@ -11,7 +11,7 @@ restored exactly after). With ``mask_policy`` the policy instead samples among t
 at its decision (all five judged), as MaskablePPO does with action masks. The policy learns from
 the decisions whose action ran (``skip_overridden``); the value, from all. Only the frames the
 agent sees, or values, are rendered; the others are physics-only steps (the same dynamics, see
-:mod:`forethought.envs.car_racing`). :func:`train_unshielded_a2c` runs the same learner with no
+:mod:`forethought.car_racing.world`). :func:`train_unshielded_a2c` runs the same learner with no
 shield, the control that shows what the learner reaches by itself.
 """
 
@@ -27,10 +27,10 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
-from forethought.envs.car_racing import ACTION_NAMES, DiscreteCarRacing
+from forethought.car_racing.lookahead import Judgement, Lookahead, LookaheadDecision
+from forethought.car_racing.snapshot import restore, snapshot
+from forethought.car_racing.world import ACTION_NAMES, DiscreteCarRacing
 from forethought.errors import InvalidInputError
-from forethought.simulator.lookahead import Judgement, Lookahead, LookaheadDecision
-from forethought.simulator.snapshot import restore, snapshot
 from forethought_client.wire import CarRacingState
 
 _MASKED = -1e8  # the logit of a masked action: probability 0, finite (no NaN in the entropy)

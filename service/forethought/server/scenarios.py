@@ -18,10 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import TypeAdapter, ValidationError
 
-from forethought.envs.base import GridWorldEnv
-from forethought.errors import ConfigurationError, InvalidInputError
-from forethought.validation import check_board
-from forethought.verdicts.baseline import (
+from forethought.baseline import (
     AllOf,
     AnyOf,
     Baseline,
@@ -33,6 +30,9 @@ from forethought.verdicts.baseline import (
     Outcome,
     StatePredicate,
 )
+from forethought.envs.base import GridWorldEnv
+from forethought.errors import ConfigurationError, InvalidInputError
+from forethought.validation import check_board
 from forethought_client.wire import (
     AllOfSpec,
     AnyOfSpec,

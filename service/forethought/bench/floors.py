@@ -5,7 +5,7 @@
   constant payload as large as the service's answer.
 * zenoh: a queryable that replies a constant payload of that size.
 
-Run as ``python -m forethought.service.floors http --port P --reply-bytes N`` or
+Run as ``python -m forethought.bench.floors http --port P --reply-bytes N`` or
 ``... zenoh --listen tcp/127.0.0.1:P --reply-bytes N``; each prints ``ready`` when it serves.
 """
 
@@ -38,7 +38,7 @@ def _reply(size: int) -> bytes:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="forethought.service.floors")
+    parser = argparse.ArgumentParser(prog="forethought.bench.floors")
     parser.add_argument("kind", choices=["http", "zenoh"])
     parser.add_argument("--port", type=int, default=0)
     parser.add_argument("--listen", default="tcp/127.0.0.1:7500")
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     import zenoh
 
-    from forethought.service.zenoh_adapter import session_config
+    from forethought.server.zenoh_adapter import session_config
 
     stop = threading.Event()
 

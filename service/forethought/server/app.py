@@ -40,18 +40,18 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from forethought import __version__
 from forethought.errors import ForethoughtError
-from forethought.service.errors import (
+from forethought.server.errors import (
     ForbiddenError,
     PayloadTooLargeError,
     UnauthorizedError,
 )
-from forethought.service.metrics import CONTENT_TYPE, ServiceMetrics
-from forethought.service.operations import media_kind, prepare
-from forethought.service.problems import problem_bytes, problem_for, problem_from_validation
-from forethought.service.registry import ScenarioRegistry
-from forethought.service.runtime import ScenarioRuntime
-from forethought.service.settings import ServiceSettings, get_settings
-from forethought.service.simulator_runtime import SimulatorRuntime
+from forethought.server.metrics import CONTENT_TYPE, ServiceMetrics
+from forethought.server.operations import media_kind, prepare
+from forethought.server.problems import problem_bytes, problem_for, problem_from_validation
+from forethought.server.registry import ScenarioRegistry
+from forethought.server.runtime import ScenarioRuntime
+from forethought.server.settings import ServiceSettings, get_settings
+from forethought.server.simulator_runtime import SimulatorRuntime
 from forethought_client import wire
 from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
@@ -349,7 +349,7 @@ def openapi_text() -> str:
     """The OpenAPI document as committed in ``openapi/openapi.json`` (see scripts/export_openapi.py)."""
     import json
 
-    from forethought.service.settings import ServiceSettings
+    from forethought.server.settings import ServiceSettings
 
     app = create_app(ServiceSettings.model_construct())  # the document depends on no setting
     return json.dumps(app.openapi(), indent=2, ensure_ascii=False) + "\n"
@@ -607,7 +607,7 @@ def create_app(settings: ServiceSettings | None = None, *, serve_zenoh: bool | N
         registry.start()
         adapter = None
         if zenoh_on:
-            from forethought.service.zenoh_adapter import ZenohAdapter
+            from forethought.server.zenoh_adapter import ZenohAdapter
 
             adapter = ZenohAdapter(registry, metrics)
             adapter.open()

@@ -16,7 +16,7 @@
         └── ForbiddenError             a wrong token, or admin disabled
 
 Each has a stable ``code`` (listed in :data:`forethought_client.wire.ERROR_CODES`); the HTTP status
-that goes with each code lives in :mod:`forethought.service.problems`.
+that goes with each code lives in :mod:`forethought.server.problems`.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 A scenario whose model is :class:`~forethought_client.wire.SimulatorModel` has no graph: each
 query carries a whole :class:`~forethought_client.wire.CarRacingState`, restored into a world
 rebuilt from the track's seed (cached by seed), and judged by the bounded lookahead
-(:mod:`forethought.simulator.lookahead`). Answers use the gridworlds' response models with
+(:mod:`forethought.car_racing.lookahead`). Answers use the gridworlds' response models with
 ``source`` "expanded" (imagined for the query), no next board, confidence 1 (the simulator is
 exact) and, with ``witness``, the continuation found (one action per imagined step).
 
@@ -16,12 +16,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple
 
-from forethought.envs.car_racing import ACTION_NAMES, ENV_ID
+from forethought.car_racing.lookahead import Judgement, Lookahead, LookaheadConfig
+from forethought.car_racing.tracks import TrackCache
+from forethought.car_racing.world import ACTION_NAMES, ENV_ID
 from forethought.errors import ConfigurationError
-from forethought.service.errors import UnknownOperationError
-from forethought.service.runtime import Answer
-from forethought.simulator.lookahead import Judgement, Lookahead, LookaheadConfig
-from forethought.simulator.tracks import TrackCache
+from forethought.server.errors import UnknownOperationError
+from forethought.server.runtime import Answer
 from forethought.validation import check_action
 from forethought_client.wire import (
     JSON_MEDIA_TYPE,

@@ -3,7 +3,7 @@
 Started as separate processes (so the clients do not share the servers' interpreter):
 
 * the service under test (``forethought serve``, HTTP and zenoh),
-* the floors (:mod:`forethought.service.floors`): a trivial FastAPI endpoint that parses a
+* the floors (:mod:`forethought.bench.floors`): a trivial FastAPI endpoint that parses a
   comparable pydantic body, and a trivial zenoh queryable, both answering as many bytes as the
   service does.
 
@@ -21,25 +21,19 @@ import multiprocessing
 import os
 import platform
 import socket
-import subprocess
 import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from forethought.server.launch import Process, free_port, start, wait_http
+
 BLOCK = 20  # queries per alternating block (floor, service, floor, ...): short, so load drifts hit both
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
 
 
 # -- a raw keep-alive HTTP/1.1 client -----------------------------------------------------------
@@ -88,60 +82,10 @@ class RawHTTP:
         self.sock.close()
 
 
-# -- processes ------------------------------------------------------------------------------------
-@dataclass
-class Process:
-    name: str
-    popen: subprocess.Popen[bytes]
-    log: Path
-
-    def stop(self) -> None:
-        if self.popen.poll() is None:
-            self.popen.terminate()
-            try:
-                self.popen.wait(15)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait()
-
-    def tail(self, lines: int = 30) -> str:
-        try:
-            return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
-        except OSError:
-            return ""
-
-
-def start(name: str, argv: list[str], folder: Path, env: dict[str, str] | None = None) -> Process:
-    log = folder / f"{name}.log"
-    with log.open("wb") as out:
-        popen = subprocess.Popen(
-            argv, stdout=out, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})}
-        )
-    return Process(name, popen, log)
-
-
-def wait_http(port: int, path: str, timeout: float, process: Process) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if process.popen.poll() is not None:
-            raise RuntimeError(f"{process.name} exited ({process.popen.returncode}):\n{process.tail()}")
-        try:
-            client = RawHTTP(port)
-            client.sock.sendall(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n".encode())
-            reply = client.sock.recv(65536)
-            client.close()
-            if reply.startswith(b"HTTP/1.1 200"):
-                return
-        except OSError:
-            pass
-        time.sleep(0.2)
-    raise RuntimeError(f"{process.name} not ready on port {port} after {timeout:.0f} s:\n{process.tail()}")
-
-
 def zenoh_session(endpoints: list[str]) -> Any:
     import zenoh
 
-    from forethought.service.zenoh_adapter import session_config
+    from forethought.server.zenoh_adapter import session_config
 
     return zenoh.open(session_config("peer", [], endpoints))
 
@@ -309,11 +253,11 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
         reply_bytes = len(answer)
 
         processes.append(
-            start("floor-http", [sys.executable, "-m", "forethought.service.floors", "http", "--port",
+            start("floor-http", [sys.executable, "-m", "forethought.bench.floors", "http", "--port",
                                  str(floor_http_port), "--reply-bytes", str(reply_bytes)], folder)
         )  # fmt: skip
         processes.append(
-            start("floor-zenoh", [sys.executable, "-m", "forethought.service.floors", "zenoh", "--listen",
+            start("floor-zenoh", [sys.executable, "-m", "forethought.bench.floors", "zenoh", "--listen",
                                   floor_zenoh, "--reply-bytes", str(reply_bytes)], folder)
         )  # fmt: skip
         floor_request = post_request("/floor", bodies[0], "application/json", floor_http_port)

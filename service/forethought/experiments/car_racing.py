@@ -17,15 +17,15 @@ from typing import Any
 
 import numpy as np
 
-from forethought.envs.car_racing import DiscreteCarRacing
-from forethought.simulator.a2c_pixels import (
+from forethought.car_racing.lookahead import Lookahead, LookaheadConfig
+from forethought.car_racing.snapshot import snapshot
+from forethought.car_racing.world import DiscreteCarRacing
+from forethought.rl.a2c_pixels import (
     A2CConfig,
     EpisodeRecord,
     train_shielded_a2c,
     train_unshielded_a2c,
 )
-from forethought.simulator.lookahead import Lookahead, LookaheadConfig
-from forethought.simulator.snapshot import snapshot
 
 Log = Callable[[str], None]
 

@@ -31,16 +31,16 @@ from typing import Any
 import zenoh
 
 from forethought.errors import ConfigurationError
-from forethought.service.errors import (
+from forethought.server.errors import (
     BadKeyExpressionError,
     PayloadTooLargeError,
     UnknownOperationError,
 )
-from forethought.service.metrics import ServiceMetrics
-from forethought.service.operations import Prepared, Reply, prepare
-from forethought.service.problems import problem_bytes, problem_for
-from forethought.service.registry import ScenarioRegistry
-from forethought.service.settings import ServiceSettings
+from forethought.server.metrics import ServiceMetrics
+from forethought.server.operations import Prepared, Reply, prepare
+from forethought.server.problems import problem_bytes, problem_for
+from forethought.server.registry import ScenarioRegistry
+from forethought.server.settings import ServiceSettings
 from forethought_client.transports.zenoh import prefer_compact_runtime
 from forethought_client.wire import (
     JSON_MEDIA_TYPE,

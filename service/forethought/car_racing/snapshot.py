@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from forethought.envs.car_racing import DiscreteCarRacing
+from forethought.car_racing.world import DiscreteCarRacing
 from forethought.errors import InvalidInputError
 from forethought_client.wire import CarBodyState, CarRacingState, CarWheelState, TrackRef
 

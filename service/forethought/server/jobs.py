@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from forethought.errors import ForethoughtError
-from forethought.service.errors import UnknownJobError
+from forethought.server.errors import UnknownJobError
 from forethought_client.wire import BuildJob
 
 log = logging.getLogger(__name__)

@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 K = TypeVar("K")
 V = TypeVar("V")
 
-KEY_FORMAT = "forethought.service.graph-key/1"
+KEY_FORMAT = "forethought.server.graph-key/1"
 FOLDER_MIN_NODES = 100_000
 """Graphs this large are stored as memory-mapped folders instead of one archive."""
 

@@ -1,4 +1,4 @@
-"""``python -m forethought.service.healthcheck``: exit 0 if this host's service answers /healthz.
+"""``python -m forethought.server.healthcheck``: exit 0 if this host's service answers /healthz.
 
 The container's HEALTHCHECK; it reads the same settings as the service (``FORETHOUGHT_HTTP_PORT``)
 and asks 127.0.0.1, with only the standard library (no client, no heavy imports).

@@ -17,9 +17,9 @@ from types import FrameType
 from typing import Any
 
 from forethought.errors import ForethoughtError
-from forethought.service.settings import ServiceSettings, check_startup, load_settings
+from forethought.server.settings import ServiceSettings, check_startup, load_settings
 
-log = logging.getLogger("forethought.service")
+log = logging.getLogger("forethought.server")
 
 
 def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,8 +73,8 @@ def configure_logging(settings: ServiceSettings) -> None:
 
 def serve(settings: ServiceSettings) -> int:
     """Run until SIGINT/SIGTERM. Returns the process's exit status."""
-    from forethought.service.metrics import ServiceMetrics
-    from forethought.service.registry import ScenarioRegistry
+    from forethought.server.metrics import ServiceMetrics
+    from forethought.server.registry import ScenarioRegistry
 
     if not (settings.http or settings.zenoh):
         log.error("nothing to serve: both HTTP and zenoh are off")
@@ -89,7 +89,7 @@ def serve(settings: ServiceSettings) -> int:
 def _serve_http(settings: ServiceSettings) -> int:
     import uvicorn
 
-    from forethought.service.app import create_app
+    from forethought.server.app import create_app
 
     app = create_app(settings)
     config = uvicorn.Config(
@@ -107,9 +107,9 @@ def _serve_http(settings: ServiceSettings) -> int:
 
 
 def _serve_zenoh(settings: ServiceSettings) -> int:
-    from forethought.service.metrics import ServiceMetrics
-    from forethought.service.registry import ScenarioRegistry
-    from forethought.service.zenoh_adapter import ZenohAdapter
+    from forethought.server.metrics import ServiceMetrics
+    from forethought.server.registry import ScenarioRegistry
+    from forethought.server.zenoh_adapter import ZenohAdapter
 
     stop = threading.Event()
 

@@ -19,7 +19,7 @@ from forethought.data.dataset import TransitionDataset
 from forethought.envs.base import GridWorldEnv
 from forethought.errors import ArtifactError, ConfigurationError
 from forethought.graph.dynamics import Dynamics, ExactDynamics, ObservedTransitions
-from forethought.service.scenarios import DEFAULTS_DIR
+from forethought.server.scenarios import DEFAULTS_DIR
 from forethought_client.wire import ArtifactModel, DefaultModel, ExactModel, ScenarioSpec, SimulatorModel
 
 log = logging.getLogger(__name__)
@@ -101,7 +101,7 @@ class WorldModels:
     Args:
         home: where models trained at start-up live (the core's artifact home).
         train_missing: train a default model that is neither shipped nor in ``home``.
-        defaults_dir: the shipped models (see :data:`~forethought.service.scenarios.DEFAULTS_DIR`).
+        defaults_dir: the shipped models (see :data:`~forethought.server.scenarios.DEFAULTS_DIR`).
     """
 
     def __init__(self, home: Path, train_missing: bool, defaults_dir: Path = DEFAULTS_DIR) -> None:

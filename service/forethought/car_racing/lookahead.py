@@ -29,10 +29,10 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
-from forethought.envs.car_racing import ACTION_NAMES, BRAKE, FPS, GAS, LEFT, NOOP, RIGHT, DiscreteCarRacing
+from forethought.car_racing.snapshot import restore, snapshot
+from forethought.car_racing.tracks import TrackCache
+from forethought.car_racing.world import ACTION_NAMES, BRAKE, FPS, GAS, LEFT, NOOP, RIGHT, DiscreteCarRacing
 from forethought.errors import InvalidInputError
-from forethought.simulator.snapshot import restore, snapshot
-from forethought.simulator.tracks import TrackCache
 from forethought.validation import check_action
 from forethought_client.wire import CarRacingState, SimulatorModel
 

@@ -1,0 +1,19 @@
+"""The server: the HTTP (FastAPI) and zenoh adapters over one oracle per scenario.
+
+Modules, from the wire inwards:
+
+* :mod:`~forethought.server.app` — the HTTP adapter (routes, problem details, OpenAPI);
+* :mod:`~forethought.server.zenoh_adapter` — the zenoh adapter (queryable, liveliness, reply_err);
+* :mod:`~forethought.server.operations` — the four queries, bytes in, bytes out, shared by both;
+* :mod:`~forethought.server.runtime` — one ready scenario: its oracle and encoded answers;
+* :mod:`~forethought.server.registry` — scenarios, build jobs, the bounded LRU of runtimes;
+* :mod:`~forethought.server.scenarios`, :mod:`~forethought.server.world_models` — configuration
+  files and model sources, turned into the core's objects;
+* :mod:`~forethought.server.cache` — the on-disk graph cache (content-hashed, checked);
+* :mod:`~forethought.server.settings`, :mod:`~forethought.server.metrics`,
+  :mod:`~forethought.server.problems`, :mod:`~forethought.server.errors`;
+* :mod:`~forethought.server.serve` — ``forethought serve``; :mod:`~forethought.server.launch` —
+  a service started as a separate process (for the benches and experiments).
+
+Importing this package imports none of them (FastAPI, zenoh and torch load on use).
+"""
