@@ -10,4 +10,5 @@ demo: venv
 test: venv
 	.venv/bin/ruff check service client tests examples scripts
 	.venv/bin/mypy
+	.venv/bin/lint-imports
 	.venv/bin/pytest

@@ -155,12 +155,22 @@ def test_two_channel_predict_layout() -> None:
     np.testing.assert_array_equal(prediction.next_obs, out.next_obs.argmax(dim=2).permute(0, 2, 3, 1).numpy())
 
 
-def test_chunked_predict_matches_one_pass(untrained: LearnedDynamics) -> None:
+#: How far a float32 confidence may move between two forwards that compute the same function with
+#: other kernels: oneDNN picks kernels per batch shape and per CPU (an AMD EPYC and an Intel machine
+#: differ in the last place), so only argmax outputs are bit-exact across shapes and machines.
+CONFIDENCE_TOLERANCE = 1e-5
+
+
+@pytest.mark.parametrize("one_side_without_onednn", [False, True], ids=["onednn", "onednn-off-chunked"])
+def test_chunked_predict_matches_one_pass(untrained: LearnedDynamics, one_side_without_onednn: bool) -> None:
     rng = np.random.default_rng(2)
     obs, actions = rng.integers(0, 3, (11, 4, 5)).astype(np.uint8), rng.integers(0, 4, 11)
     whole = untrained.predict(obs, actions)
-    chunked = LearnedDynamics(untrained.net, chunk_size=3).predict(obs, actions)
-    for field in ("next_obs", "reward", "terminated", "confidence"):
+    with torch.backends.mkldnn.flags(enabled=not one_side_without_onednn):
+        chunked = LearnedDynamics(untrained.net, chunk_size=3).predict(obs, actions)
+    # argmax outputs: bit-equal whatever the kernels
+    for field in ("next_obs", "reward", "terminated"):
         np.testing.assert_array_equal(getattr(chunked, field), getattr(whole, field))
+    np.testing.assert_allclose(chunked.confidence, whole.confidence, rtol=0, atol=CONFIDENCE_TOLERANCE)
     with pytest.raises(InvalidInputError, match="chunk_size: expected a positive int, got 0"):
         LearnedDynamics(untrained.net, chunk_size=0)

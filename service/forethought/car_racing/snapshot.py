@@ -21,13 +21,15 @@ from __future__ import annotations
 import hashlib
 import math
 import struct
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from forethought.car_racing.world import DiscreteCarRacing
 from forethought.errors import InvalidInputError
 from forethought_client.wire import CarBodyState, CarRacingState, CarWheelState, TrackRef
+
+if TYPE_CHECKING:  # the world's snapshot() calls this module: a runtime import would be a cycle
+    from forethought.car_racing.world import DiscreteCarRacing
 
 __all__ = ["TrackMismatchError", "restore", "snapshot", "track_digest", "track_ref"]
 
