@@ -5,6 +5,7 @@
     ForethoughtError
     ├── InvalidInputError      (also a ValueError) input that does not fit: field, expected, received
     ├── NoSafeActionError      the selection rule found no safe action and fails closed
+    ├── WireFormatError        (also a ValueError) bytes that are not a valid binary batch
     ├── ClientError            the client got no usable answer from the service
     │   ├── TransportError         no answer came back
     │   │   ├── ServiceUnavailableError  cannot connect, connection lost, no zenoh queryable
@@ -44,6 +45,7 @@ __all__ = [
     "ServiceFailureWarning",
     "ServiceUnavailableError",
     "TransportError",
+    "WireFormatError",
 ]
 
 
@@ -78,6 +80,15 @@ class NoSafeActionError(ForethoughtError):
     """No action is safe and the declared fallback fails closed."""
 
     code = "no_safe_action"
+
+
+class WireFormatError(ForethoughtError, ValueError):
+    """Bytes that are not a valid binary batch (wrong magic, truncated, inconsistent sizes).
+
+    The service answers it as a ``malformed_request`` problem; the client, reading a reply, as a
+    :class:`ProtocolError`."""
+
+    code = "malformed_request"
 
 
 class ClientError(ForethoughtError):

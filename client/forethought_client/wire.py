@@ -41,6 +41,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from forethought_client.errors import WireFormatError
+
 __all__ = [
     "BOARDS_MEDIA_TYPE",
     "ERROR_CODES",
@@ -643,10 +645,6 @@ def liveliness_key(replica: str, prefix: str = KEY_PREFIX) -> str:
 
 
 # -- binary batches ------------------------------------------------------------------------------
-class WireFormatError(ValueError):
-    """Bytes that are not a valid binary batch (wrong magic, truncated, inconsistent sizes)."""
-
-
 _BOARDS_MAGIC = b"FTB1"
 _MASKS_MAGIC = b"FTM1"
 _NEXT_MAGIC = b"FTN1"

@@ -1,12 +1,13 @@
-"""From a world id to a working oracle: explore, train, imagine, judge (each step cached).
+"""From a world id to a working oracle: explore, train, imagine, judge.
 
 This is the one place that strings the core together; the CLI, the demo, the benchmarks and
-the service all call it. Artifacts live under ``home`` (default ``./artifacts`` or
-``$FORETHOUGHT_HOME``), one folder per world:
+the service all call it. :func:`prepare_world` keeps the dataset and the model under ``home``
+(default ``./artifacts`` or ``$FORETHOUGHT_HOME``), one folder per world, and reuses them when they
+are there; the imagined graph is built anew on each call (the service caches graphs itself, in
+:mod:`forethought.server.cache`):
 
     <home>/<world>/transitions.npz      the explorers' dataset
     <home>/<world>/model/               weights (safetensors) + model.json
-    <home>/<world>/graph-learned.npz    the imagined graph
 """
 
 from __future__ import annotations
@@ -17,8 +18,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from forethought.baseline import Baseline
 from forethought.data.dataset import TransitionDataset
@@ -262,7 +261,3 @@ def prepare_world(
     oracle = make_oracle(env, graph, dynamics, observed)
     return PreparedWorld(env, dataset, coverage, dynamics, model_info, graph, oracle, timings)
 
-
-def start_state_ids(graph: ImaginedGraph) -> np.ndarray:
-    """Node ids that are expanded (the states that have verdicts)."""
-    return np.flatnonzero(graph.expanded)

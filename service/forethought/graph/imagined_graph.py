@@ -160,16 +160,6 @@ class ImaginedGraph:
         result[self.successors[hit]] = True
         return result
 
-    def path_boards(self, start: int, actions: list[int]) -> list[int]:
-        """Node ids visited by following ``actions`` from node ``start`` (stops at a gap)."""
-        nodes = [start]
-        for action in actions:
-            nxt = int(self.successors[nodes[-1], action])
-            if nxt < 0:
-                break
-            nodes.append(nxt)
-        return nodes
-
     def summary(self) -> dict[str, int]:
         """Counts for reports: nodes, terminal nodes, transitions, uncertain/rejected edges."""
         flags = self.edge_flags
