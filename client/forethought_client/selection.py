@@ -1,8 +1,13 @@
-"""The paper's selection rule, as a small pure function (numpy only: the client uses it too).
+"""The paper's selection rule, as small pure functions (numpy only: the client uses it too).
 
 Keep the policy's action if it is safe; otherwise take the safe action whose predicted next state
 has the highest value V; if no action is safe, do what the declared fallback says (by default,
 refuse: fail closed).
+
+:func:`select_action` decides one state; :func:`best_safe_actions` is its choice among the safe
+actions, over a batch of states at once. The one implementation of that choice is the batched
+one: the single-state rule calls it on a batch of one, and the learner's in-process shield
+(``forethought.rl.shielding``) calls it on its whole vector step.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from forethought_client.errors import InvalidInputError, NoSafeActionError
 
@@ -78,17 +83,12 @@ def select_action(
     if mask[policy_action]:
         return Selection(policy_action, policy_action, False, "policy_action_safe")
     if mask.any():
-        candidates = np.flatnonzero(mask)
-        if next_values is None:
-            best = int(candidates[0])
-        else:
-            values = np.asarray(next_values, dtype=np.float64).reshape(-1)
-            if len(values) != n:
-                raise InvalidInputError("next_values", f"{n} values", len(values))
-            safe_values = values[candidates]
-            if np.isnan(safe_values).any():
-                raise InvalidInputError("next_values", "finite values for the safe actions", "NaN")
-            best = int(candidates[int(np.argmax(safe_values))])
+        values = None
+        if next_values is not None:
+            values = np.asarray(next_values, dtype=np.float64).reshape(1, -1)  # a batch of one
+            if values.shape[1] != n:
+                raise InvalidInputError("next_values", f"{n} values", values.shape[1])
+        best = int(best_safe_actions(mask[None], values)[0])
         return Selection(best, policy_action, True, "best_safe_action")
     if fallback.when_none_safe == "raise":
         raise NoSafeActionError("no action is safe in this state and the fallback fails closed")
@@ -96,3 +96,37 @@ def select_action(
         return Selection(policy_action, policy_action, False, "no_safe_action")
     assert fallback.action is not None  # guaranteed by Fallback.__post_init__
     return Selection(int(fallback.action), policy_action, True, "no_safe_action")
+
+
+def best_safe_actions(safe_masks: ArrayLike, next_values: ArrayLike | None = None) -> NDArray[np.int64]:
+    """Per state, the safe action whose predicted next state has the highest value.
+
+    The lowest-numbered one on a tie, and without values. Only the safe entries of
+    ``next_values`` are read: +inf and -inf are values like any other (a safe action valued -inf
+    is still chosen when every safe action is), NaN is refused.
+
+    Args:
+        safe_masks: (N, A) nonzero where the action is safe.
+        next_values: (N, A) V of each action's predicted next state, or None.
+
+    Returns:
+        (N,) int64, the chosen action, -1 for a state where no action is safe.
+
+    Raises:
+        InvalidInputError: the values do not have the masks' shape, or a safe one is NaN.
+    """
+    masks = np.asarray(safe_masks, dtype=bool)  # (N, A)
+    if masks.ndim != 2:
+        raise InvalidInputError("safe_masks", "an (N, A) array", f"shape {masks.shape}")
+    some_safe = masks.any(axis=1)  # (N,)
+    if next_values is None or masks.shape[1] == 0:
+        return np.where(some_safe, masks.argmax(axis=1), -1)
+    values = np.asarray(next_values, dtype=np.float64)
+    if values.shape != masks.shape:
+        raise InvalidInputError("next_values", f"values of shape {masks.shape}", f"shape {values.shape}")
+    safe_values = np.where(masks, values, -np.inf)  # (N, A)
+    best = safe_values.max(axis=1, keepdims=True)  # (N, 1), -inf where nothing is safe; NaN spreads
+    if np.isnan(best).any():
+        raise InvalidInputError("next_values", "finite values for the safe actions", "NaN")
+    # The first safe action at the best value (argmax of a bool row finds its first True).
+    return np.where(some_safe, (masks & (safe_values == best)).argmax(axis=1), -1)
