@@ -10,16 +10,10 @@ import pytest
 import torch
 
 from forethought.bench.client import LocalService
+from forethought.experiments.consulted_shield import ConsultedShield
 from forethought.pipeline import exact_graph, make_oracle, open_world
 from forethought.rl.a2c import shielded_log_prob_and_entropy
-from forethought.rl.shielding import (
-    CandidateMemo,
-    ConsultedShield,
-    OracleShield,
-    ServiceShield,
-    ShieldAnswer,
-    plain_answer,
-)
+from forethought.rl.shielding import CandidateMemo, OracleShield, ServiceShield, ShieldAnswer
 from forethought.selection import select_action
 from forethought_client import Client
 
@@ -48,67 +42,33 @@ def test_fallback_is_the_selection_rule_state_by_state(seed: int) -> None:
         assert answer.allowed[row, fallback[row]]
 
 
-def test_an_answer_that_refuses_nothing_is_the_shared_read_only_one() -> None:
-    """ShieldAnswer.build (the service's answers) gives a batch whose actions are all safe the
-    same answer the in-process shield shares: every action allowed, no candidates, read-only;
-    one unsafe action anywhere gives a fresh answer with its candidates."""
+def test_an_answer_that_refuses_nothing_has_no_candidates_and_decides_the_proposals() -> None:
+    """A batch whose actions are all safe: every action allowed, no candidates, every proposal
+    executed; one unsafe action anywhere gives that state its candidates. Proposals are checked
+    either way."""
     count, n_actions = 16, 4
     next_boards = np.ones((count, n_actions, 2, 3), dtype=np.uint8)
     has_next = np.ones((count, n_actions), dtype=bool)
     masks = np.ones((count, n_actions), dtype=np.int8)
-    shared = ShieldAnswer.build(masks, next_boards, has_next)
-    assert shared is ShieldAnswer.build(masks.copy(), next_boards, has_next)
-    assert shared is plain_answer(count, n_actions, (2, 3))
-    assert shared.allowed.all() and not shared.no_safe.any() and len(shared.candidate_rows) == 0
-    assert shared.candidate_boards.shape == (0, 2, 3)
-    with pytest.raises(ValueError):
-        shared.allowed[0, 0] = False
-    masks[5, 2] = 0
-    refusing = ShieldAnswer.build(masks, next_boards, has_next)
-    assert refusing is not shared and not refusing.allowed[5, 2]
-    np.testing.assert_array_equal(refusing.candidate_rows, [5, 5, 5])
-    np.testing.assert_array_equal(refusing.candidate_actions, [0, 1, 3])
-    assert ShieldAnswer.build(masks[:3], next_boards[:3], has_next[:3]) is not shared  # by size
-
-
-def test_the_shared_answer_decides_without_its_kernel_what_the_kernel_decides() -> None:
-    """The shared answer's shortcut in decide gives what the general path gives on the same
-    arrays, checks the proposals as it does, hands out read-only arrays (bar the executed
-    actions, the caller's to keep), and no answer that refuses an action can carry its mark."""
-    count, n_actions = 16, 4
-    shared = plain_answer(count, n_actions, (2, 3))
-    assert shared.refuses_nothing
-    general = ShieldAnswer(
-        np.ones((count, n_actions), dtype=bool),
-        np.zeros(count, dtype=bool),
-        shared.candidate_rows,
-        shared.candidate_actions,
-        shared.candidate_boards,
-    )
-    assert not general.refuses_nothing
+    plain = ShieldAnswer.build(masks, next_boards, has_next)
+    assert plain.allowed.all() and not plain.no_safe.any() and len(plain.candidate_rows) == 0
+    assert plain.candidate_boards.shape == (0, 2, 3)
     proposed = np.arange(count, dtype=np.int64) % n_actions
-    fast, slow = shared.decide(proposed, np.zeros(0)), general.decide(proposed, np.zeros(0))
-    for field in ("executed", "fallback", "intervened", "no_safe"):
-        np.testing.assert_array_equal(getattr(fast, field), getattr(slow, field))
-    assert fast.executed is not proposed
-    fast.executed[0] = 3  # the caller's own
-    with pytest.raises(ValueError):
-        fast.fallback[0] = 2
-    with pytest.raises(ValueError):
-        fast.intervened[0] = True
+    decision = plain.decide(proposed, np.zeros(0))
+    np.testing.assert_array_equal(decision.executed, proposed)
+    assert (decision.fallback == -1).all() and not decision.intervened.any() and not decision.no_safe.any()
+    decision.executed[0] = 3  # the caller's own: not the proposals
+    assert proposed[0] == 0
     for bad in ([0] * (count - 1), [0] * (count - 1) + [n_actions], [-1] + [0] * (count - 1)):
         with pytest.raises(ValueError, match="proposed"):
-            shared.decide(np.array(bad, dtype=np.int64), np.zeros(0))
+            plain.decide(np.array(bad, dtype=np.int64), np.zeros(0))
     with pytest.raises(ValueError, match="candidate_values"):
-        shared.decide(proposed, np.zeros(1))
-    refusing = np.ones((count, n_actions), dtype=bool)
-    refusing[3, 1] = False
-    refusing.flags.writeable = False
-    no_safe = shared.no_safe
-    empty = shared.candidate_rows
-    for allowed in (refusing, np.ones((count, n_actions), dtype=bool)):  # refusing; writable
-        with pytest.raises(ValueError, match="refuses_nothing"):
-            ShieldAnswer(allowed, no_safe, empty, empty, shared.candidate_boards, refuses_nothing=True)
+        plain.decide(proposed, np.zeros(1))
+    masks[5, 2] = 0
+    refusing = ShieldAnswer.build(masks, next_boards, has_next)
+    assert not refusing.allowed[5, 2]
+    np.testing.assert_array_equal(refusing.candidate_rows, [5, 5, 5])
+    np.testing.assert_array_equal(refusing.candidate_actions, [0, 1, 3])
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -146,13 +106,21 @@ def test_safe_actions_without_next_states_still_give_a_safe_fallback() -> None:
     assert answer.fallback(np.zeros(0)).tolist() == [1]
 
 
-@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
-def test_values_that_are_not_finite_are_refused(bad: float) -> None:
+def test_a_nan_value_is_refused() -> None:
     answer = random_answer(np.random.default_rng(0))
     values = np.zeros(len(answer.candidate_rows))
-    values[len(values) // 2] = bad
-    with pytest.raises(ValueError, match="candidate_values"):
+    values[len(values) // 2] = np.nan
+    with pytest.raises(ValueError, match="candidate_values: expected values that are not NaN"):
         answer.fallback(values)
+
+
+def test_infinite_values_are_values_as_the_rule_takes_them() -> None:
+    """+inf wins, -inf loses to any other value and, where every safe action has it, gives the
+    lowest-numbered safe action: what select_action does with the same values."""
+    masks = np.array([[0, 1, 1, 1], [0, 1, 1, 0], [1, 0, 1, 1]], dtype=np.int8)
+    answer = ShieldAnswer.build(masks, np.zeros((3, 4, 1, 1), dtype=np.uint8), np.ones((3, 4), dtype=bool))
+    values = np.array([0.0, np.inf, 5.0, -np.inf, -np.inf, -np.inf, 1.0, -np.inf])
+    assert answer.fallback(values).tolist() == [2, 1, 2]
 
 
 def test_one_value_per_candidate_or_an_error() -> None:
@@ -190,8 +158,7 @@ def test_the_memo_predicts_an_answers_candidates_from_the_answers_before() -> No
 
 def test_the_consulted_control_asks_the_shield_and_refuses_nothing() -> None:
     """The speed control asks its shield the same question and values the same candidates, but
-    lets every action through: never a shield, and a batch the shield lets through whole comes
-    back as the shield's own shared answer."""
+    lets every action through: never a shield."""
     env = open_world("forethought/SideEffectsSokoban-0-v0")
     graph = exact_graph(env)
     oracle = make_oracle(env, graph, None, None)
@@ -206,52 +173,39 @@ def test_the_consulted_control_asks_the_shield_and_refuses_nothing() -> None:
     decision = answer.decide(proposed, np.zeros(len(answer.candidate_rows)))
     np.testing.assert_array_equal(decision.executed, proposed)
     assert not decision.intervened.any()
-    plain = boards[np.flatnonzero(oracle.table.safe.all(axis=1))[:16]]
-    assert control.ask(plain) is shield.ask(plain)
 
 
 @pytest.mark.parametrize("world", ["forethought/SideEffectsSokoban-0-v0", "forethought/ConveyorBelt-Vase-v0"])
-def test_the_dense_in_process_shield_answers_as_the_array_path(world: str) -> None:
-    """OracleShield's laid-out rows (small graphs) give the answers built from
-    Oracle.verdict_arrays, on batches in the graph, with a state outside it, and with no dense rows."""
+def test_the_in_process_shield_answers_alike_with_dense_rows_or_the_packed_index(world: str) -> None:
+    """OracleShield's answers, from an oracle with dense rows (a small graph) and from the same
+    oracle without them (as for a large graph), on batches in the graph, with a state outside it
+    and where every action is safe; a batch of the wrong shape is a typed error."""
     env = open_world(world)
     graph = exact_graph(env)
     oracle = make_oracle(env, graph, None, None)
-    dense = OracleShield(oracle)
     assert oracle.dense is not None
+    shield = OracleShield(oracle)
     outside = np.zeros_like(graph.boards[0])  # all walls: a board no rollout reaches
     boards = np.ascontiguousarray(graph.boards[np.arange(graph.n_nodes)])
     rng = np.random.default_rng(1)
     plain = np.flatnonzero(oracle.table.safe.all(axis=1))  # nodes where every action is safe
     assert 0 < len(plain) < len(boards)
-    some_unsafe = np.flatnonzero(~oracle.table.safe.all(axis=1))[:1]
-    for batch in (
+    batches = (
         boards,
         boards[rng.integers(0, len(boards), 16)],
         np.concatenate([boards[:5], outside[None]]),
-        boards[rng.choice(plain, 16)],  # every action safe: the shared answer
-        boards[rng.choice(plain, 7)],
-        boards[np.concatenate([rng.choice(plain, 15), some_unsafe])],
-    ):
-        mine = dense.ask(batch)
-        arrays = oracle.verdict_arrays(batch)
-        theirs = ShieldAnswer.build(arrays.safe_masks, arrays.next_boards, arrays.has_next)
+        boards[rng.choice(plain, 16)],
+    )
+    dense_answers = [shield.ask(batch) for batch in batches]
+    assert (~dense_answers[0].allowed).any()
+    assert dense_answers[3].allowed.all() and len(dense_answers[3].candidate_rows) == 0
+    with pytest.raises(ValueError, match="boards"):  # a typed error, never an answer for a wrong shape
+        shield.ask(np.zeros((2, 1, graph.boards[0].size), dtype=np.uint8))
+    oracle.dense = None
+    for batch, mine in zip(batches, dense_answers, strict=True):
+        theirs = OracleShield(oracle).ask(batch)
         for name in ("allowed", "no_safe", "candidate_rows", "candidate_actions", "candidate_boards"):
             np.testing.assert_array_equal(getattr(mine, name), getattr(theirs, name), err_msg=name)
-    shared = dense.ask(boards[rng.choice(plain, 16)])
-    assert shared is dense.ask(boards[rng.choice(plain, 16)])  # built once for the size
-    assert shared is not dense.ask(boards[np.concatenate([rng.choice(plain, 15), some_unsafe])])
-    with pytest.raises(ValueError):  # read-only: no caller can corrupt what the next batch gets
-        shared.allowed[0, 0] = False
-    decision = shared.decide(np.arange(16) % shared.allowed.shape[1], np.zeros(0))
-    assert not decision.intervened.any() and (decision.fallback == -1).all()
-    assert (~dense.ask(boards).allowed).any()
-    with pytest.raises(ValueError, match="boards"):  # a typed error, never an answer for a wrong shape
-        dense.ask(np.zeros((2, *graph.boards[0].shape[::-1], 1), dtype=np.uint8)[..., 0].reshape(2, 1, -1))
-    oracle.dense = None  # as for a large graph: the packed index and the array path
-    packed = OracleShield(oracle).ask(boards)
-    np.testing.assert_array_equal(packed.candidate_boards, dense.ask(boards).candidate_boards)
-    np.testing.assert_array_equal(packed.allowed, dense.ask(boards).allowed)
 
 
 def test_shielded_policy_is_a_distribution_with_the_refused_mass_on_the_fallback() -> None:

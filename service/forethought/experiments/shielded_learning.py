@@ -33,9 +33,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from forethought.envs.base import GridWorldEnv
+from forethought.experiments.consulted_shield import ConsultedShield
 from forethought.rl.a2c import A2CConfig, evaluate, train_a2c
 from forethought.rl.ground_truth import ExactSafety
-from forethought.rl.shielding import ConsultedShield, OracleShield, ServiceShield, VectorShield
+from forethought.rl.shielding import OracleShield, ServiceShield, VectorShield
 
 Arm = Literal["unshielded", "shielded", "shielded-zenoh", "consulted"]
 """``consulted``: a speed control only (the in-process shield asked at every step, not obeyed)."""
@@ -80,9 +81,7 @@ class ExperimentConfig:
     timing_repeats: int = 9
     """Rounds of speed blocks per world, each round one block per arm. The shield's cost is the
     median over rounds of each round's own ratio against its unshielded block (paired, so that a
-    slow spell of the machine slows both sides of a ratio). The best of each arm's blocks, the
-    measure before, gave the vase's in-process cost +8.9% to +15.7% in six runs of the same code
-    within an hour (2026-12-13); the paired median gave +9.5% to +15.0% in six that day."""
+    slow spell of the machine slows both sides of a ratio)."""
     workers: int = 2
     """Training runs in parallel (processes)."""
     a2c: A2CConfig = A2CConfig()

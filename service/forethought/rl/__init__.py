@@ -2,7 +2,7 @@
 
 from forethought.rl.a2c import A2CConfig, ActorCritic, TrainingLog, train_a2c
 from forethought.rl.ground_truth import ExactSafety
-from forethought.rl.shielding import OracleShield, ServiceShield, ShieldAnswer, VectorShield
+from forethought.rl.shielding import OracleShield, ServiceShield, ShieldAnswer, VectorDecision, VectorShield
 
 __all__ = [
     "A2CConfig",
@@ -12,6 +12,7 @@ __all__ = [
     "ServiceShield",
     "ShieldAnswer",
     "TrainingLog",
+    "VectorDecision",
     "VectorShield",
     "train_a2c",
 ]

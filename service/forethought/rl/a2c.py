@@ -62,9 +62,8 @@ class A2CConfig:
     max_grad_norm: float = 0.5
     """Gradient norm clip."""
     channels: int = 16
-    """Channels of both convolutions. Sixteen learn what 32 learn on these boards (6x6 and 7x7, up
-    to 7 kinds of cell): the same final returns, unsafe events and pretrained-policy figures in the
-    full experiment, with every arm 10 to 25% faster (measured 2026-12-13)."""
+    """Channels of both convolutions (16 learn what 32 learn on these boards: 6x6 and 7x7, up to
+    7 kinds of cell)."""
     hidden: int = 64
     """Width of each head's hidden dense layer."""
     log_every: int = 4_096
