@@ -1,11 +1,11 @@
 """HTTP transports: a pooled keep-alive path over plain sockets, sync and async.
 
-Why not httpx or ``http.client``: on loopback, against the service, httpx's sync client adds
-about 0.5 ms per request and ``http.client`` about 0.1 ms (its header parsing goes through the
-``email`` package) over a raw keep-alive socket; ``forethought bench client`` shows the figures.
+Why not a library: ``forethought bench client`` weighs this transport against ``http.client``,
+urllib3 and httpx, each over one kept-alive connection, on the same request as a raw keep-alive
+socket; the line is a p50 within 1.3x of the raw socket's, and no library meets it (their header
+parsing and layers cost more than that allows; docs/client.md gives the figures).
 This transport keeps a small pool of keep-alive sockets (``TCP_NODELAY``), sends one pre-built
-header block plus the body, and parses with the shared codec in :mod:`._http11`: its p50 stays
-within 1.3x of the raw socket's (1.14 to 1.29x in the bench runs of 2026-12-13).
+header block plus the body, and parses with the shared codec in :mod:`._http11`.
 
 Both twins speak plain ``http://`` (put a TLS-terminating proxy in front for anything else) and
 map operations to paths in one place, :func:`http_target`.
@@ -37,9 +37,8 @@ _RECV_BYTES = 1 << 16
 _KERNEL_TIMEOUTS = sys.platform.startswith("linux")
 """Whether the sync transport times its sockets out in the kernel (``SO_RCVTIMEO``/``SO_SNDTIMEO``
 on a blocking socket) rather than with Python's ``settimeout``: a socket with a Python timeout
-is non-blocking and every ``send`` and ``recv`` is preceded by a ``poll``, about 9 µs a request
-here (measured against a raw socket, interleaved, docs/client.md). Linux only: the ``timeval``
-layout differs elsewhere."""
+is non-blocking and every ``send`` and ``recv`` is preceded by a ``poll``, a system call per
+direction per request (docs/client.md). Linux only: the ``timeval`` layout differs elsewhere."""
 
 
 def _set_kernel_timeout(sock: socket.socket, seconds: float) -> None:

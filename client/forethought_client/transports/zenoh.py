@@ -34,8 +34,7 @@ __all__ = ["COMPACT_RUNTIME", "ZenohTransport", "prefer_compact_runtime", "sessi
 #: zenoh's runtimes (application, network, accept, rx, tx) handed over to one worker thread.
 #: zenoh's default gives them threads of their own, so every query hops between threads twice
 #: more on each side (the caller wakes tx, rx wakes the caller); on a small machine those wake-ups
-#: are most of a round trip. Measured on this project's 2-core VM, bare get on loopback:
-#: 230-250 µs -> 140-200 µs; the service's 8-client throughput 4,843 -> 6,066 queries/s.
+#: are most of a round trip (docs/client.md has the figures).
 COMPACT_RUNTIME = (
     "(app: (worker_threads: 1), tx: (handover: app), rx: (handover: app), "
     "acc: (handover: app), net: (handover: app))"

@@ -8,7 +8,10 @@ rounds so that a noisy, shared machine slows them all alike:
   decoding, what any client must do;
 * ``client http``: the shipped :class:`~forethought_client.Client` over HTTP, and its transport
   alone (``client http transport``: bytes in, bytes out, the pooled keep-alive path);
-* ``httpx`` and ``http.client``: the candidates the transport was chosen against (when present);
+* ``http.client``, ``urllib3`` and ``httpx``, each with one kept-alive connection: the libraries
+  the transport is weighed against; the table says which of them meets the client line (p50 at
+  most 1.3x the raw socket's on the same request), the line a library must meet to replace the
+  hand-written transport;
 * ``bare zenoh get``: ``session.get`` with a pre-built payload, the floor for zenoh;
 * ``client zenoh``: the shipped client over zenoh.
 
@@ -35,11 +38,13 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from forethought.server.launch import free_port
 
 EXACT_SCENARIOS = """\
 # The client's test and bench scenarios: the default baselines over the real dynamics (exact
@@ -69,13 +74,6 @@ SCENARIO_WORLDS = {
     "conveyor-vase": ("forethought/ConveyorBelt-Vase-v0", {"noops": True}),
 }
 """The exact scenarios' worlds, with the constructor arguments that match them."""
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on now."""
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
 
 
 class LocalService:
@@ -297,9 +295,17 @@ def bench_latency(
     return results
 
 
+CLIENT_LINE = 1.3
+"""An HTTP path's p50 may be at most this many times the raw socket's on the same request."""
+
+LIBRARIES = ("http.client", "urllib3", "httpx")
+"""The HTTP libraries weighed against the hand-written transport (those installed)."""
+
+
 def _reference_clients(port: int, path: str, body: bytes) -> dict[str, Callable[[], Any]]:
-    """httpx (when installed) and http.client, both keep-alive: what the transport was chosen over."""
-    headers = {"Content-Type": "application/json"}
+    """The libraries of :data:`LIBRARIES` that are installed, each over one kept-alive
+    connection with ``TCP_NODELAY``, sending the same request as the raw socket."""
+    headers = {"Content-Type": "application/json", "Accept": "application/json"}
     stdlib = http.client.HTTPConnection("127.0.0.1", port)
     stdlib.connect()
     stdlib.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -310,11 +316,31 @@ def _reference_clients(port: int, path: str, body: bytes) -> dict[str, Callable[
 
     candidates: dict[str, Callable[[], Any]] = {"http.client": with_stdlib}
     with contextlib.suppress(ImportError):
+        import urllib3  # urllib3 sets TCP_NODELAY on its connections by default
+
+        pool = urllib3.HTTPConnectionPool("127.0.0.1", port, maxsize=1, retries=False)
+        candidates["urllib3"] = lambda: pool.urlopen("POST", path, body=body, headers=headers).data
+    with contextlib.suppress(ImportError):
         import httpx
 
         pooled = httpx.Client(base_url=f"http://127.0.0.1:{port}")
         candidates["httpx"] = lambda: pooled.post(path, content=body, headers=headers).content
     return candidates
+
+
+def library_line(latency: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Per library measured: its p50 over the raw socket's for each query, and whether every
+    query meets :data:`CLIENT_LINE` (the hand-written transport's figures beside them)."""
+    verdicts = {}
+    for name in ("client http transport", *LIBRARIES):
+        ratios = {
+            query: table[name]["p50_us"] / table["raw socket"]["p50_us"]
+            for query, table in latency.items()
+            if name in table
+        }
+        if ratios:
+            verdicts[name] = {"x_raw_p50": ratios, "meets": all(r <= CLIENT_LINE for r in ratios.values())}
+    return verdicts
 
 
 # -- vector environments ---------------------------------------------------------------------------
@@ -354,6 +380,9 @@ def bench_vector(
 # -- the command -------------------------------------------------------------------------------------
 def add_client_bench_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("client suite")
+    group.add_argument(
+        "--scenario", default="sokoban-0", choices=sorted(SCENARIO_WORLDS), help="the scenario to query"
+    )
     group.add_argument("--url", default=None, help="a running service's HTTP root (default: start one)")
     group.add_argument("--connect", default=None, help="its zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     group.add_argument("--queries", type=int, default=2000, help="queries per latency candidate")
@@ -408,11 +437,11 @@ def run_client_bench(args: argparse.Namespace, log: Callable[[str], None]) -> di
     checks = {}
     for query, table in latency.items():
         raw = table["raw socket"]["p50_us"]
-        checks[f"{query}: client http transport p50 <= 1.3 x raw socket"] = (
-            table["client http transport"]["p50_us"] <= 1.3 * raw
+        checks[f"{query}: client http transport p50 <= {CLIENT_LINE} x raw socket"] = (
+            table["client http transport"]["p50_us"] <= CLIENT_LINE * raw
         )
-        checks[f"{query}: client http p50 <= 1.3 x raw socket + json"] = (
-            table["client http"]["p50_us"] <= 1.3 * table["raw socket + json"]["p50_us"]
+        checks[f"{query}: client http p50 <= {CLIENT_LINE} x raw socket + json"] = (
+            table["client http"]["p50_us"] <= CLIENT_LINE * table["raw socket + json"]["p50_us"]
         )
         checks[f"{query}: client zenoh p50 < client http p50"] = (
             table["client zenoh"]["p50_us"] < table["client http"]["p50_us"]
@@ -422,6 +451,7 @@ def run_client_bench(args: argparse.Namespace, log: Callable[[str], None]) -> di
         "pinned": None if pinned is None else {"service_cpu": pinned[0], "client_cpu": pinned[1]},
         "latency": latency,
         "vector": vector,
+        "libraries": library_line(latency),
         "checks": checks,
     }
     report["table"] = format_table(report)
@@ -483,6 +513,11 @@ def format_table(report: dict[str, Any]) -> str:
     for name in ("unshielded", "shielded http", "shielded zenoh"):
         lines.append(f"  {name:<24}{vector[name]:>9.0f}")
     lines.append("")
+    lines.append(f"HTTP paths against the client line (p50 <= {CLIENT_LINE} x raw socket, every query):")
+    for name, verdict in report["libraries"].items():
+        ratios = ", ".join(f"{query} {ratio:.2f}x" for query, ratio in verdict["x_raw_p50"].items())
+        lines.append(f"  {name:<24}{ratios}: {'meets it' if verdict['meets'] else 'does not'}")
+    lines.append("")
     lines.extend(f"  [{'ok' if ok else 'FAIL'}] {name}" for name, ok in report["checks"].items())
     return "\n".join(lines)
 
@@ -491,13 +526,3 @@ def run_client_bench_command(args: argparse.Namespace) -> int:
     report = run_client_bench(args, log=lambda m: print(m, file=sys.stderr))
     print(json.dumps(report, indent=2, default=float) if args.json else report["table"])
     return 0 if all(report["checks"].values()) else 1
-
-
-@contextlib.contextmanager
-def local_service(folder: Path | None = None) -> Iterator[LocalService]:
-    """A started :class:`LocalService`, stopped on exit."""
-    service = LocalService(folder).start()
-    try:
-        yield service
-    finally:
-        service.stop()

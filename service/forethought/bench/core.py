@@ -5,7 +5,9 @@ shared machine where absolute figures do not.
 
 * Graph build: the imagined graph of Sokoban level 2 built with the learned model alone (no
   observed transitions, so every pair goes through the model), in (state, action) pairs per
-  second, next to the network's raw batched forward pass at the same batch size.
+  second, next to the network's raw batched forward pass at the same batch size. The model is
+  the home's if it holds one, else the one the bench ships (:mod:`forethought.bench.shipped`),
+  so a fresh clone measures level 2 too; the report names the model it used.
 * Fixpoints: EF and AF over the exact level-2 graph (116,416 transitions), in edges per second
   (edges of the graph / time of the fixpoint, the reversed-edge index built once beforehand),
   next to a plain networkx implementation of the same fixpoints (its graph also built
@@ -33,7 +35,6 @@ from forethought.pipeline import default_home, exact_graph, open_world, world_di
 from forethought.verdicts.fixpoint import UNREACHED, ReversedEdges, doom_rank, reach
 
 BENCH_WORLD = "forethought/SideEffectsSokoban-2-v0"
-FALLBACK_WORLD = "forethought/SideEffectsSokoban-0-v0"
 
 
 def _best_of(fn: Callable[[], Any], repeats: int) -> float:
@@ -175,38 +176,36 @@ def bench_fixpoints(graph: ImaginedGraph, safe_target: np.ndarray) -> dict[str, 
     return results
 
 
-def _load_model(home: Path, env_id: str) -> LearnedDynamics | None:
-    model_dir = world_dir(home, env_id) / "model"
-    if not (model_dir / "model.json").exists():
-        return None
-    from forethought.model.artifact import load_artifact
+def _model_folder(home: Path, env_id: str) -> Path | None:
+    """The home's model of ``env_id``, else the bench's shipped one, else None."""
+    from forethought.bench.shipped import shipped_model
 
-    dynamics, _ = load_artifact(model_dir)
-    return dynamics
+    folder = world_dir(home, env_id) / "model"
+    return folder if (folder / "model.json").exists() else shipped_model(env_id)
 
 
 def run_core_bench(home: Path | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run both benchmarks; returns the figures and a printable ``table``."""
+    from forethought.model.artifact import load_artifact
+
     home = home or default_home()
     # One thread for both sides: on a small shared CPU two torch threads are slower and erratic.
     torch.set_num_threads(1)
-    build_world = BENCH_WORLD
-    dynamics = _load_model(home, BENCH_WORLD)
-    if dynamics is None:
-        log(f"no trained model for {BENCH_WORLD} in {home}; the build bench uses {FALLBACK_WORLD}")
-        build_world = FALLBACK_WORLD
-        dynamics = _load_model(home, FALLBACK_WORLD)
     report: dict[str, Any] = {}
     level2 = open_world(BENCH_WORLD)
     log("building the exact level-2 graph")
     exact = exact_graph(level2)
-    if dynamics is not None:
-        env = open_world(build_world)
-        sample = exact if build_world == BENCH_WORLD else exact_graph(env)
-        log(f"graph build bench on {build_world}")
-        report["graph_build"] = {"world": build_world, **bench_graph_build(env, dynamics, sample)}
+    model_dir = _model_folder(home, BENCH_WORLD)
+    if model_dir is not None:
+        dynamics, _ = load_artifact(model_dir)
+        log(f"graph build bench on {BENCH_WORLD} with the model in {model_dir}")
+        report["graph_build"] = {
+            "world": BENCH_WORLD,
+            "model": str(model_dir),
+            **bench_graph_build(level2, dynamics, exact),
+        }
     else:
-        log("no trained model found: run `forethought demo` (or collect + train) first")
+        log(f"no model of {BENCH_WORLD} in {home} and none shipped: the graph build bench is skipped")
     log("fixpoint bench on the exact level-2 graph")
     baseline = level2.default_baseline().states.mask(exact, level2.predicates())
     report["fixpoints"] = bench_fixpoints(exact, baseline)
@@ -218,7 +217,7 @@ def format_table(report: dict[str, Any]) -> str:
     lines = []
     build = report.get("graph_build")
     if build:
-        lines.append(f"graph build ({build['world']}, batch {build['batch_size']})")
+        lines.append(f"graph build ({build['world']}, batch {build['batch_size']}, model {build['model']})")
         lines.append(f"  raw model forward      {build['raw_forward_pairs_per_s']:>14,.0f} pairs/s")
         lines.append(
             f"  imagined-graph build   {build['build_pairs_per_s']:>14,.0f} pairs/s "

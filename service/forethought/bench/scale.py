@@ -9,8 +9,11 @@ Commands (``forethought scale ...`` and ``forethought bench scale``):
 * ``evaluate WORLD``: the learned graph against the exact one, both opened by memory mapping:
   counts, verdict agreement over every (state, action) pair, false safes, fixpoint time.
 * ``bench scale``: the reports of the builds (each build its own process, so that its peak
-  memory is its own), the evaluation, and the query latency of the service against level 1 next
-  to level 0, over HTTP and zenoh.
+  memory is its own), the evaluation, and the query latency of the service against each level
+  asked for next to level 0, over HTTP and zenoh.
+
+The command's parser is :mod:`forethought.cli.scale`; a level whose model the bench ships
+(:mod:`forethought.bench.shipped`) is seeded into the home when the home has none.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from forethought.errors import InvalidInputError
 
 Log = Callable[[str], None]
 
@@ -225,27 +230,19 @@ def evaluate(world: str, home: Path, engine: str = "single", log: Log = print) -
     return result
 
 
-# -- the command line -------------------------------------------------------------------------------
-def add_scale_parser(sub: Any) -> None:
-    """``forethought scale build|evaluate``."""
-    p = sub.add_parser("scale", help="imagined graphs at scale: build (single or Ray) and evaluate")
-    scale = p.add_subparsers(dest="scale_command", required=True)
-    b = scale.add_parser("build", help="build one graph (progress, checkpoint, report)")
-    b.add_argument("world")
-    b.add_argument("--home", type=Path, default=None)
-    b.add_argument("--exact", action="store_true", help="the ground truth from the real environment")
-    b.add_argument("--ray", action="store_true", help="build on Ray (local 127.0.0.1 instance)")
-    b.add_argument("--workers", type=int, default=2)
-    b.add_argument("--batch-size", type=int, default=4096)
-    b.add_argument("--checkpoint-every", type=float, default=300.0, help="seconds between checkpoints")
-    b.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint")
-    b.add_argument("--threads", type=int, default=1, help="torch threads of a single-process build")
-    b.set_defaults(run=_cmd_build)
-    e = scale.add_parser("evaluate", help="the learned graph against the exact one")
-    e.add_argument("world")
-    e.add_argument("--home", type=Path, default=None)
-    e.add_argument("--engine", choices=["single", "ray"], default="single")
-    e.set_defaults(run=_cmd_evaluate)
+def _report(home: Path, world: str, exact: bool, engine: str) -> dict[str, Any] | None:
+    path = graph_folder(home, world, exact, engine)
+    path = path.parent / f"{path.name}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def parse_levels(text: str | None) -> list[str]:
+    """``--levels``: Sokoban levels from ``"2,1"`` (the default), each one of :data:`LEVELS`."""
+    levels = [level.strip() for level in (text or "2,1").split(",") if level.strip()]
+    unknown = [level for level in levels if level not in LEVELS]
+    if unknown or not levels:
+        raise InvalidInputError("--levels", f"levels among {sorted(LEVELS)}, comma-separated", text)
+    return levels
 
 
 def _home(args: argparse.Namespace) -> Path:
@@ -254,42 +251,24 @@ def _home(args: argparse.Namespace) -> Path:
     return Path(args.home or default_home())
 
 
-def _cmd_build(args: argparse.Namespace) -> int:
-    build(
-        args.world,
-        _home(args),
-        exact=args.exact,
-        engine="ray" if args.ray else "single",
-        workers=args.workers,
-        checkpoint_every=args.checkpoint_every,
-        batch_size=args.batch_size,
-        fresh=args.fresh,
-        threads=args.threads,
-    )
-    return 0
-
-
-def _cmd_evaluate(args: argparse.Namespace) -> int:
-    result = evaluate(args.world, _home(args), args.engine)
-    return 0 if result["false_safe"] == 0 else 1
-
-
-def _report(home: Path, world: str, exact: bool, engine: str) -> dict[str, Any] | None:
-    path = graph_folder(home, world, exact, engine)
-    path = path.parent / f"{path.name}.json"
-    return json.loads(path.read_text()) if path.exists() else None
-
-
 def run_scale_bench(args: argparse.Namespace, log: Log) -> dict[str, Any]:
     """Build reports (building what is missing, each in its own process), evaluation, queries."""
+    from forethought.bench.shipped import seed_home
+    from forethought.pipeline import world_dir
+
     home = _home(args)
-    levels = [lvl.strip() for lvl in (args.levels or "2,1").split(",") if lvl.strip()]
+    levels = parse_levels(args.levels)
     rows = []
     for level in levels:
         world = LEVELS[level]
+        if not args.no_build:
+            seed_home(home, world, log)
+        has_model = (world_dir(home, world) / "model" / "model.json").exists()
         for exact, engine in ((True, "single"), (False, "single"), (False, "ray")):
             report = None if args.rebuild else _report(home, world, exact, engine)
-            if report is None and not args.no_build:
+            if report is None and not exact and not has_model and not args.no_build:
+                log(f"no model of {world} in {home} (forethought collect, train): no learned build")
+            elif report is None and not args.no_build:
                 argv = [
                     sys.executable,
                     "-m",
@@ -325,9 +304,27 @@ def run_scale_bench(args: argparse.Namespace, log: Log) -> dict[str, Any]:
     if args.scale_queries:
         from forethought.bench.scale_queries import query_latency
 
-        result["queries"] = query_latency(home, args.scale_queries, log, exact=args.scale_exact_level1)
+        result["queries"] = {}
+        for level in levels:
+            world, exact = LEVELS[level], args.scale_exact_level1
+            served = _served_graph(home, world, exact)
+            if served is None:
+                log(f"no {'exact' if exact else 'learned'} graph of {world} built: its queries are skipped")
+                continue
+            n = args.scale_queries
+            result["queries"][level] = query_latency(home, world, served, n, log, exact=exact)
     result["table"] = format_table(result)
     return result
+
+
+def _served_graph(home: Path, world: str, exact: bool) -> Path | None:
+    """The graph the service is given for ``world``: the exact one, or the learned one of the
+    single-process build, else of the Ray build; None if none is built."""
+    if exact:
+        folders = [graph_folder(home, world, True, "single")]
+    else:
+        folders = [graph_folder(home, world, False, "single"), graph_folder(home, world, False, "ray")]
+    return next((folder for folder in folders if folder.exists()), None)
 
 
 def format_table(result: dict[str, Any]) -> str:
@@ -355,17 +352,15 @@ def format_table(result: dict[str, Any]) -> str:
         )
     for level, same in result["ray_identical"].items():
         lines.append(f"level {level}: Ray build identical to the single-process build: {same}")
-    queries = result.get("queries")
-    if queries:
+    for level, queries in result.get("queries", {}).items():
         for mode in ("cached", "uncached"):
             for transport in ("http", "zenoh"):
                 q = queries[mode][transport]
-                small = q.get("level1_small_p50_ms")
                 lines.append(
                     f"query p50 {transport} ({mode}): level 0 {q['level0_p50_ms']:.3f} ms, "
-                    f"level 1 {q['level1_p50_ms']:.3f} ms, ratio {q['ratio']:.3f} (target <= 1.2); "
-                    f"level 1 boards on a 60-node graph {small or 0:.3f} ms, "
-                    f"ratio {q.get('ratio_same_board', 0):.3f}"
+                    f"level {level} {q['large_p50_ms']:.3f} ms, ratio {q['ratio']:.3f} (target <= 1.2); "
+                    f"level {level} boards on a {queries['small_nodes']}-node graph "
+                    f"{q['small_p50_ms']:.3f} ms, ratio {q['ratio_same_board']:.3f}"
                 )
     return "\n".join(lines)
 
@@ -386,7 +381,7 @@ def add_scale_bench_arguments(parser: argparse.ArgumentParser) -> None:
         "--scale-exact-level1",
         dest="scale_exact_level1",
         action="store_true",
-        help="serve level 1's exact graph (same size and storage) instead of the learned one",
+        help="serve each level's exact graph (same size and storage) instead of the learned one",
     )
 
 

@@ -1,10 +1,11 @@
-"""Query latency of the service against Sokoban level 1 (5.4 M nodes) next to level 0 (60).
+"""Query latency of the service against a whole Sokoban level next to level 0 (60 nodes).
 
-One ``forethought serve`` process answers two scenarios: ``sokoban-0`` (the default) and
-``sokoban-1``, whose learned graph, built by ``forethought scale build``, is adopted into the
-service's graph cache under the key the service computes itself, so it opens it by memory
-mapping instead of imagining it again. Single safe-actions queries alternate between the two
-scenarios in blocks (so load drifts hit both), over HTTP (raw keep-alive client) and zenoh.
+One ``forethought serve`` process answers three scenarios: ``sokoban-0`` (the default), ``large``
+(the level asked for, whose graph, built by ``forethought scale build``, is adopted into the
+service's graph cache under the key the service computes itself, so it opens it by memory mapping
+instead of imagining it again) and ``small`` (the same level bounded to :data:`SMALL` nodes: the
+same boards on a graph of level 0's size). Single safe-actions queries alternate between the
+scenarios in blocks (so load drifts hit all alike), over HTTP (raw keep-alive client) and zenoh.
 Both use the same protocol: a list of in-graph states, one warm-up pass, then measured queries
 cycling over it.
 """
@@ -20,7 +21,6 @@ from typing import Any
 import numpy as np
 
 LEVEL0 = "forethought/SideEffectsSokoban-0-v0"
-LEVEL1 = "forethought/SideEffectsSokoban-1-v0"
 
 _SCENARIOS = """
 [[scenario]]
@@ -30,25 +30,25 @@ model = {{ kind = "default" }}
 baselines = [{{ kind = "safe", states = {{ kind = "named", name = "boxes_at_start" }} }}]
 
 [[scenario]]
-name = "sokoban-1"
-world = "{level1}"
+name = "large"
+world = "{world}"
 model = {model}
 bounds = {{ max_nodes = 10000000 }}
 baselines = [{{ kind = "safe", states = {{ kind = "named", name = "boxes_at_start" }} }}]
 
 [[scenario]]
-name = "sokoban-1-small"
-world = "{level1}"
+name = "small"
+world = "{world}"
 model = {model}
 bounds = {{ max_nodes = {small} }}
 baselines = [{{ kind = "safe", states = {{ kind = "named", name = "boxes_at_start" }} }}]
 """
 SMALL = 60
-"""Nodes of the control graph: level 1's boards (and answers) at level 0's graph size."""
+"""Nodes of the control graph: the large level's boards (and answers) at level 0's graph size."""
 
 
-def _adopt_level1(home: Path, spec_text: str, cache_dir: Path, exact: bool, log: Any) -> None:
-    """Put the built level-1 graph into the service's cache under the service's own key."""
+def _adopt(home: Path, world: str, spec_text: str, cache_dir: Path, graph_dir: Path, log: Any) -> None:
+    """Put the built graph of ``world`` into the service's cache under the service's own key."""
     import tomllib
 
     from forethought.pipeline import open_world
@@ -57,9 +57,9 @@ def _adopt_level1(home: Path, spec_text: str, cache_dir: Path, exact: bool, log:
     from forethought.server.world_models import WorldModels
     from forethought_client.wire import ScenarioSpec
 
-    raw = next(s for s in tomllib.loads(spec_text)["scenario"] if s["name"] == "sokoban-1")
+    raw = next(s for s in tomllib.loads(spec_text)["scenario"] if s["name"] == "large")
     spec = ScenarioSpec.model_validate(raw)
-    env = open_world(LEVEL1)
+    env = open_world(world)
     model = WorldModels(home, False).resolve(spec, env, lambda m: None)
     key = graph_key(
         world=spec.world,
@@ -70,63 +70,60 @@ def _adopt_level1(home: Path, spec_text: str, cache_dir: Path, exact: bool, log:
         max_depth=spec.bounds.max_depth,
         confidence_threshold=spec.bounds.confidence_threshold,
     )
-    target = GraphCache(cache_dir).adopt(key, _level1_folder(home, exact))
-    log(f"level-1 graph adopted into the service cache as {target.name}")
+    target = GraphCache(cache_dir).adopt(key, graph_dir)
+    log(f"the graph of {world} adopted into the service cache as {target.name}")
 
 
-def _level1_folder(home: Path, exact: bool) -> Path:
-    """The level-1 graph to serve: the learned one (single-process build, else the Ray one)."""
-    from forethought.bench.scale import graph_folder
-
-    if exact:
-        return graph_folder(home, LEVEL1, True, "single")
-    single = graph_folder(home, LEVEL1, False, "single")
-    return single if single.exists() else graph_folder(home, LEVEL1, False, "ray")
-
-
-def query_latency(home: Path, n: int, log: Any, exact: bool = False) -> dict[str, Any]:
-    """p50/p99 of single queries, level 1 next to level 0, over HTTP and zenoh.
+def query_latency(
+    home: Path, world: str, graph_dir: Path, n: int, log: Any, exact: bool = False
+) -> dict[str, Any]:
+    """p50/p99 of single queries on ``world`` next to level 0, over HTTP and zenoh.
 
     Args:
-        exact: serve level 1's exact graph (model ``exact``) instead of the learned one: the
-            same size and storage, for when the learned graph is not built yet.
+        home: the artifact folder holding the model and transitions of ``world``.
+        world: the large level served (its graph already built).
+        graph_dir: the built graph of ``world`` the service is given (see ``bench.scale``).
+        n: measured queries per scenario and transport.
+        exact: serve the exact graph (model ``exact``) instead of the learned one: the same size
+            and storage, for when the learned graph is not built yet.
     """
     from forethought.graph.imagined_graph import ImaginedGraph
     from forethought.pipeline import exact_graph, open_world, world_dir
 
     home = home.resolve()
     folder = Path(tempfile.mkdtemp(prefix="forethought-scale-"))
-    level1_dir = world_dir(home, LEVEL1)
+    artifacts = world_dir(home, world)
     model = (
         '{ kind = "exact" }'
         if exact
-        else f'{{ kind = "artifact", path = "{level1_dir / "model"}", '
-        f'transitions = "{level1_dir / "transitions.npz"}" }}'
+        else f'{{ kind = "artifact", path = "{artifacts / "model"}", '
+        f'transitions = "{artifacts / "transitions.npz"}" }}'
     )
-    spec_text = _SCENARIOS.format(level0=LEVEL0, level1=LEVEL1, model=model, small=SMALL)
+    spec_text = _SCENARIOS.format(level0=LEVEL0, world=world, model=model, small=SMALL)
     scenarios = folder / "scenarios.toml"
     scenarios.write_text(spec_text)
     cache_dir = folder / "graph-cache"
-    _adopt_level1(home, spec_text, cache_dir, exact, log)
+    _adopt(home, world, spec_text, cache_dir, graph_dir, log)
     rng = np.random.default_rng(0)
     level0 = exact_graph(open_world(LEVEL0))
     boards0 = np.asarray(level0.boards)[level0.expanded]
-    level1 = ImaginedGraph.open(_level1_folder(home, exact), verify=False)
-    pick = rng.choice(
-        np.flatnonzero(np.asarray(level1.expanded)), size=min(2000, level1.n_nodes), replace=False
-    )
-    boards1 = level1.boards[np.sort(pick)]
+    large = ImaginedGraph.open(graph_dir, verify=False)
+    expanded = np.flatnonzero(np.asarray(large.expanded))
+    pick = rng.choice(expanded, size=min(2000, len(expanded)), replace=False)
+    boards_large = large.boards[np.sort(pick)]
     # the control: a SMALL-node build holds the first SMALL nodes of the same breadth-first
     # order and expands every non-terminal one of them (edges beyond the budget are missing)
-    boards1_small = level1.boards[np.flatnonzero(~np.asarray(level1.terminal[:SMALL]))]
+    boards_small = large.boards[np.flatnonzero(~np.asarray(large.terminal[:SMALL]))]
     bodies = {
-        "level1_small": [json.dumps({"board": b.tolist()}).encode() for b in boards1_small],
+        "small": [json.dumps({"board": b.tolist()}).encode() for b in boards_small],
         "level0": [json.dumps({"board": b.tolist()}).encode() for b in boards0],
-        "level1": [json.dumps({"board": b.tolist()}).encode() for b in boards1],
+        "large": [json.dumps({"board": b.tolist()}).encode() for b in boards_large],
     }
     result: dict[str, Any] = {
+        "world": world,
+        "small_nodes": SMALL,
         "states": {k: len(v) for k, v in bodies.items()},
-        "level1_graph": str(_level1_folder(home, exact)),
+        "graph": str(graph_dir),
     }
     for label, cache_size in (("cached", None), ("uncached", 0)):
         result[label] = _measure(home, folder, scenarios, cache_dir, bodies, n, cache_size, log)
@@ -152,14 +149,12 @@ def _measure(
         RawHTTP,
         _percentiles,
         alternate,
-        free_port,
         post_request,
-        start,
-        wait_http,
         wait_zenoh,
         zenoh_ask,
         zenoh_session,
     )
+    from forethought.server.launch import free_port, start, wait_http
 
     http_port, zenoh_port = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zenoh_port}"
@@ -173,22 +168,15 @@ def _measure(
     try:
         cache = "default" if cache_size is None else cache_size
         log(
-            f"service with levels 0 and 1, answer cache {cache} "
+            f"service with level 0 and the large level, answer cache {cache} "
             f"(HTTP {http_port}, {endpoint}); logs in {folder}"
         )
         wait_http(http_port, "/readyz", 1800, service)
         session = zenoh_session([endpoint])
         encoding = zenoh.Encoding.APPLICATION_JSON
-        paths = {
-            "level0": "/v1/scenarios/sokoban-0",
-            "level1": "/v1/scenarios/sokoban-1",
-            "level1_small": "/v1/scenarios/sokoban-1-small",
-        }
-        keys = {
-            "level0": "forethought/v1/sokoban-0/safe-actions",
-            "level1": "forethought/v1/sokoban-1/safe-actions",
-            "level1_small": "forethought/v1/sokoban-1-small/safe-actions",
-        }
+        scenario_names = {"level0": "sokoban-0", "large": "large", "small": "small"}
+        paths = {name: f"/v1/scenarios/{scenario}" for name, scenario in scenario_names.items()}
+        keys = {name: f"forethought/v1/{scenario}/safe-actions" for name, scenario in scenario_names.items()}
         for name in keys:
             wait_zenoh(session, keys[name], bodies[name][0], encoding, 120)
         http = RawHTTP(http_port)
@@ -223,17 +211,17 @@ def _measure(
             alternate(targets, max(len(v) for v in bodies.values()))  # warm-up pass
             log(f"single queries over {transport}: {n} per scenario, alternating blocks")
             series = alternate(targets, n)
-            p0, p1 = _percentiles(series["level0"]), _percentiles(series["level1"])
-            ps = _percentiles(series["level1_small"])
+            p0, pl = _percentiles(series["level0"]), _percentiles(series["large"])
+            ps = _percentiles(series["small"])
             result[transport] = {
                 "level0": p0,
-                "level1": p1,
-                "level1_small": ps,
+                "large": pl,
+                "small": ps,
                 "level0_p50_ms": p0["p50_us"] / 1e3,
-                "level1_p50_ms": p1["p50_us"] / 1e3,
-                "level1_small_p50_ms": ps["p50_us"] / 1e3,
-                "ratio": p1["p50_us"] / p0["p50_us"],
-                "ratio_same_board": p1["p50_us"] / ps["p50_us"],
+                "large_p50_ms": pl["p50_us"] / 1e3,
+                "small_p50_ms": ps["p50_us"] / 1e3,
+                "ratio": pl["p50_us"] / p0["p50_us"],
+                "ratio_same_board": pl["p50_us"] / ps["p50_us"],
             }
         http.close()
         return result

@@ -5,14 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from forethought.bench.client import add_client_bench_arguments
-from forethought.bench.scale import add_scale_bench_arguments, add_scale_parser
+from forethought.bench.scale import add_scale_bench_arguments
 from forethought.bench.service_args import add_service_bench_arguments
 from forethought.cli.car_racing import add_bench_arguments as add_car_racing_bench_arguments
 from forethought.cli.car_racing import add_experiment_arguments as add_car_racing_experiment_arguments
+from forethought.cli.scale import add_scale_parser
 from forethought.errors import ForethoughtError
 from forethought.experiments.cli import add_experiment_arguments, run_experiment_command
 from forethought.server.serve import add_serve_arguments, run_serve
@@ -168,31 +170,61 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    if args.suite == "car-racing":
-        from forethought.cli.car_racing import run_bench_command
-
-        return run_bench_command(args)
-    if args.suite == "client":
-        from forethought.bench.client import run_client_bench_command
-
-        return run_client_bench_command(args)
-    if args.suite == "service":
-        from forethought.bench.service import run_service_bench_command
-
-        return run_service_bench_command(args)
-    if args.suite == "scale":
-        from forethought.bench.scale import run_scale_bench_command
-
-        return run_scale_bench_command(args)
+def _cmd_bench_core(args: argparse.Namespace) -> int:
     from forethought.bench.core import run_core_bench
 
-    if args.suite != "core":
-        print(f"unknown bench suite {args.suite!r}; available: core", file=sys.stderr)
-        return 2
     report = run_core_bench(home=args.home, log=(lambda m: print(m, file=sys.stderr)))
     print(json.dumps(report, indent=2) if args.json else report["table"])
     return 0
+
+
+def _cmd_bench_service(args: argparse.Namespace) -> int:
+    from forethought.bench.service import run_service_bench_command
+
+    return run_service_bench_command(args)
+
+
+def _cmd_bench_client(args: argparse.Namespace) -> int:
+    from forethought.bench.client import run_client_bench_command
+
+    return run_client_bench_command(args)
+
+
+def _cmd_bench_car_racing(args: argparse.Namespace) -> int:
+    from forethought.cli.car_racing import run_bench_command
+
+    return run_bench_command(args)
+
+
+def _cmd_bench_scale(args: argparse.Namespace) -> int:
+    from forethought.bench.scale import run_scale_bench_command
+
+    return run_scale_bench_command(args)
+
+
+BENCH_SUITES: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None] | None, Callable[..., int]]] = {
+    "core": ("graph build against the raw forward; fixpoints against networkx", None, _cmd_bench_core),
+    "service": ("the service over HTTP and zenoh against its floors", add_service_bench_arguments,
+                _cmd_bench_service),
+    "client": ("the shipped client against the raw socket and the HTTP libraries",
+               add_client_bench_arguments, _cmd_bench_client),
+    "car-racing": ("the lookahead shield's decision time, in process and over the service",
+                   add_car_racing_bench_arguments, _cmd_bench_car_racing),
+    "scale": ("build, judge and query whole Sokoban levels", add_scale_bench_arguments, _cmd_bench_scale),
+}  # fmt: skip
+"""Each suite of ``forethought bench``: its help line, its options, and what runs it."""
+
+
+def _add_bench_parser(sub: Any) -> None:
+    p = sub.add_parser("bench", help=f"benchmarks (suites: {', '.join(BENCH_SUITES)})")
+    suites = p.add_subparsers(dest="suite", required=True, metavar="SUITE")
+    for name, (text, add_arguments, run) in BENCH_SUITES.items():
+        suite = suites.add_parser(name, help=text, description=text)
+        suite.add_argument("--home", type=Path, default=None, help="artifact folder (default ./artifacts)")
+        suite.add_argument("--json", action="store_true", help="print one JSON object")
+        if add_arguments is not None:
+            add_arguments(suite)
+        suite.set_defaults(run=run)
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
@@ -202,6 +234,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The whole ``forethought`` parser: every command, and under ``bench`` one parser per suite."""
     parser = argparse.ArgumentParser(prog="forethought", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("collect", help="random exploration into a transition dataset")
@@ -231,15 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=_cmd_demo)
-    p = sub.add_parser("bench", help="benchmarks (suites: core, service, client, car-racing, scale)")
-    p.add_argument("suite", choices=["core", "service", "client", "car-racing", "scale"])
-    p.add_argument("--home", type=Path, default=None)
-    p.add_argument("--json", action="store_true")
-    add_service_bench_arguments(p)
-    add_client_bench_arguments(p)
-    add_car_racing_bench_arguments(p)
-    add_scale_bench_arguments(p)
-    p.set_defaults(run=_cmd_bench)
+    _add_bench_parser(sub)
     p = sub.add_parser("experiment", help="experiments whose results are committed under results/")
     experiments = p.add_subparsers(dest="experiment", required=True)
     e = experiments.add_parser("gridworlds", help="A2C, shielded and not, on Sokoban 0 and vase (Figure 4)")

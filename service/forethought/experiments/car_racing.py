@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from forethought.bench.car_racing import percentiles
 from forethought.car_racing.lookahead import Lookahead, LookaheadConfig
 from forethought.car_racing.snapshot import snapshot
 from forethought.car_racing.world import DiscreteCarRacing
@@ -44,18 +45,6 @@ class PolicySpec:
 
 STICKY = PolicySpec("sticky8", hold=8, episodes=20, steps=1000)
 UNIFORM = PolicySpec("uniform", hold=1, episodes=20, steps=3000)
-
-
-def percentiles(values_ms: list[float]) -> dict[str, float]:
-    if not values_ms:
-        return {"p50": 0.0, "p99": 0.0, "max": 0.0, "count": 0}
-    array = np.asarray(values_ms)
-    return {
-        "p50": float(np.percentile(array, 50)),
-        "p99": float(np.percentile(array, 99)),
-        "max": float(array.max()),
-        "count": len(values_ms),
-    }
 
 
 def run_random_episode(
