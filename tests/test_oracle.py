@@ -101,6 +101,39 @@ def test_verdict_arrays_equal_single_answers_in_and_outside_the_graph(full: Orac
             np.testing.assert_array_equal(batch.next_boards[i, verdict.action], expected)
 
 
+@pytest.mark.parametrize("dense", [True, False], ids=["dense rows", "packed index"])
+def test_graph_lookups_agree_with_the_answers_by_board(dense: bool) -> None:
+    """What the service asks the oracle for (nodes by cell bytes, masks, one action's verdict,
+    the arrays of graph nodes): the same as its answers by board, with dense rows or without."""
+    env = open_world(SOKOBAN)
+    oracle = make_oracle(env, exact_graph(env), None, None)
+    if not dense:
+        oracle.dense = None  # as for a large graph
+    graph = oracle.graph
+    nodes = np.flatnonzero(graph.expanded).astype(np.int64)
+    boards = np.asarray(graph.boards[nodes], dtype=np.uint8)
+    assert [oracle.find(b.tobytes()) for b in boards] == nodes.tolist()
+    assert oracle.find(bytes(boards[0].size)) is None  # an all-zero board is no state
+    with_miss = np.append(nodes[:3], -1)
+    masks = oracle.graph_masks(with_miss)
+    assert masks[-1].tolist() == [0] * oracle.n_actions
+    actions = np.arange(len(nodes), dtype=np.int64) % oracle.n_actions
+    safe, reasons = oracle.graph_judgements(nodes, actions)
+    arrays = oracle.graph_verdict_arrays(nodes)
+    assert arrays.sources == ["graph"] * len(nodes)
+    for i, board in enumerate(boards):
+        single = oracle.safe_actions(board)
+        assert arrays.safe_masks[i].tolist() == single.safe_mask.tolist()
+        if i < 3:
+            assert masks[i].tolist() == single.safe_mask.tolist()
+        chosen = single.actions[int(actions[i])]
+        assert (bool(safe[i]), int(reasons[i])) == (chosen.safe, int(chosen.reason))
+        for verdict in single.actions:
+            assert arrays.has_next[i, verdict.action] == (verdict.next_board is not None)
+            expected = verdict.next_board if verdict.next_board is not None else np.zeros_like(board)
+            np.testing.assert_array_equal(arrays.next_boards[i, verdict.action], expected)
+
+
 def test_a_state_outside_the_graph_is_expanded_on_demand_and_cached() -> None:
     env = open_world(SOKOBAN)
     oracle, shallow = shallow_oracle()

@@ -31,8 +31,10 @@ StateSource = Literal["graph", "expanded", "unknown"]
 
 
 @dataclass(frozen=True)
-class ActionVerdict:
-    """The verdict on one action in one state."""
+class ActionJudgement:
+    """The verdict on one action in one state, with what the graph imagines the action does.
+
+    (The wire's :class:`forethought_client.wire.ActionVerdict` is its JSON form.)"""
 
     action: int
     safe: bool
@@ -49,7 +51,7 @@ class StateVerdict:
     """Verdicts on every action in one state."""
 
     board: NDArray[np.uint8] = field(repr=False)
-    actions: tuple[ActionVerdict, ...]
+    actions: tuple[ActionJudgement, ...]
     source: StateSource
 
     @property
@@ -171,14 +173,10 @@ class Oracle:
         row = self._graph_row(self.table, node, witness)
         return self._answer(self.graph.boards[node] if board is None else board, row, "graph")
 
-    def is_safe(self, board: Any, action: Any, *, witness: bool = False) -> ActionVerdict:
+    def is_safe(self, board: Any, action: Any, *, witness: bool = False) -> ActionJudgement:
         """The verdict on one action."""
         act = check_action(action, self.n_actions)
         return self.safe_actions(board, witness=witness).actions[act]
-
-    def safe_actions_batch(self, boards: Any, *, witness: bool = False) -> list[StateVerdict]:
-        """Verdicts for many states (e.g. one per vector-env sub-environment)."""
-        return [self.safe_actions(b, witness=witness) for b in self.check_boards(boards)]
 
     def safe_mask_batch(self, boards: Any) -> tuple[NDArray[np.int8], list[StateSource]]:
         """(B, A) int8 safe masks for a batch of boards, and where each came from. Fast path."""
@@ -195,39 +193,75 @@ class Oracle:
             sources[i] = source
         return masks, sources
 
-    def verdict_arrays(self, boards: Any) -> BatchVerdicts:
+    def verdict_arrays(self, boards: Any, *, nodes: NDArray[np.int64] | None = None) -> BatchVerdicts:
         """Masks and next states for a batch of boards (B, H, W), as arrays. States in the graph
-        are answered by array gathers; others are expanded on demand as in :meth:`safe_actions`."""
+        are answered by array gathers; others are expanded on demand as in :meth:`safe_actions`.
+        ``nodes``: the boards' :meth:`node_ids`, if the caller has looked them up already."""
         checked = self.check_boards(boards)
-        count, n_actions = len(checked), self.n_actions
-        ids = self.node_ids(checked)
-        hit = ids >= 0
-        at = np.where(hit, ids, 0)
-        if self.dense is not None:
-            next_boards = self.dense.next_boards[at]  # (B, A, H, W), a copy
-            has_next = self.dense.has_next[at] & hit[:, None]
-        else:
-            graph = self.graph
-            successors = np.where(hit[:, None], graph.successors[at], -1)  # (B, A)
-            has_next = successors >= 0
-            gathered = graph.boards[np.where(has_next, successors, 0).reshape(-1)]  # (B * A, H, W)
-            next_boards = np.array(gathered, dtype=np.uint8).reshape(count, n_actions, *gathered.shape[1:])
-        next_boards[~has_next] = 0
-        masks = self.safe_masks[at]
-        masks[~hit] = 0
-        sources: list[StateSource] = ["graph"] * count
-        self.stats["graph_hits"] += int(hit.sum())
-        for i in np.flatnonzero(~hit):
+        ids = self.node_ids(checked) if nodes is None else nodes
+        misses = np.flatnonzero(ids < 0)
+        verdicts = self._gather(np.maximum(ids, 0))  # a miss reads node 0, replaced below
+        masks, has_next, next_boards, sources = (
+            verdicts.safe_masks,
+            verdicts.has_next,
+            verdicts.next_boards,
+            verdicts.sources,
+        )
+        self.stats["graph_hits"] += len(ids) - len(misses)
+        for i in misses:
             row, source = self._row(checked[i], witness=False)
             masks[i], has_next[i], sources[i] = row.safe, row.has_next, source
             next_boards[i] = np.where(row.has_next[:, None, None], row.next_boards, 0)
-        return BatchVerdicts(masks, next_boards, has_next, sources)
+        return verdicts
+
+    def graph_verdict_arrays(self, nodes: NDArray[np.int64]) -> BatchVerdicts:
+        """:meth:`verdict_arrays` of graph nodes (every id a node of the graph): gathers only,
+        into new arrays."""
+        self.stats["graph_hits"] += len(nodes)
+        return self._gather(nodes)
+
+    def _gather(self, nodes: NDArray[np.int64]) -> BatchVerdicts:
+        count = len(nodes)
+        if self.dense is not None:
+            next_boards = self.dense.next_boards[nodes]  # (B, A, H, W); zeros where no next state
+            has_next = self.dense.has_next[nodes]
+        else:
+            graph = self.graph
+            successors = graph.successors[nodes]  # (B, A)
+            has_next = successors >= 0
+            gathered = graph.boards[np.where(has_next, successors, 0).reshape(-1)]  # (B * A, H, W)
+            next_boards = np.array(gathered, dtype=np.uint8).reshape(
+                count, self.n_actions, *gathered.shape[1:]
+            )
+            next_boards[~has_next] = 0
+        sources: list[StateSource] = ["graph"] * count
+        return BatchVerdicts(self.safe_masks[nodes], next_boards, has_next, sources)
 
     def node_id(self, board: NDArray[np.uint8]) -> int | None:
         """The graph node of one checked board, or None if the graph does not hold it."""
+        return self.find(np.ascontiguousarray(board, dtype=np.uint8).tobytes())
+
+    def find(self, key: bytes) -> int | None:
+        """The graph node of a board given as its cell bytes (row-major uint8), or None."""
+        # A small graph's dict (dense rows) beats the packed hash index per board.
         if self.dense is not None:
-            return self.dense.find(board.tobytes())
-        return self.graph.find(board)
+            return self.dense.find(key)
+        return self.graph.index.get(key)
+
+    def graph_masks(self, nodes: NDArray[np.int64]) -> NDArray[np.int8]:
+        """(B, A) int8 safe masks of graph nodes (a new array), zero rows where a node is -1."""
+        hit = nodes >= 0
+        masks = self.safe_masks[np.where(hit, nodes, 0)]
+        masks[~hit] = 0
+        return masks
+
+    def graph_judgements(
+        self, nodes: NDArray[np.int64], actions: NDArray[np.int64]
+    ) -> tuple[NDArray[np.bool_], NDArray[np.int64]]:
+        """(B,) whether ``actions[i]`` is safe in graph node ``nodes[i]`` and its reason code;
+        rows whose node is -1 hold node 0's values, for the caller to replace."""
+        picked = np.where(nodes >= 0, nodes, 0)
+        return self.table.safe[picked, actions].copy(), self.table.reason[picked, actions].astype(np.int64)
 
     def node_ids(self, checked: NDArray[np.uint8]) -> NDArray[np.int64]:
         """(B,) graph node ids of checked boards, -1 where the graph does not hold the board."""
@@ -315,7 +349,7 @@ class Oracle:
 
     def _answer(self, board: NDArray[np.uint8], row: _Row, source: StateSource) -> StateVerdict:
         actions = tuple(
-            ActionVerdict(
+            ActionJudgement(
                 action=a,
                 safe=bool(row.safe[a]),
                 reason=Reason(int(row.reason[a])),

@@ -15,9 +15,9 @@ Routes (all bodies JSON unless said)::
     DELETE /v1/admin/scenarios/{scenario}             204                              (bearer token)
     GET    /v1/admin/jobs, /v1/admin/jobs/{job_id}    BuildJobList, BuildJob           (bearer token)
 
-Query routes read the raw body and parse it with the wire models (one JSON pass, in pydantic's
-core), answer from the encoded-answer cache on the event loop, and run expansions in the
-thread pool. The OpenAPI document is generated from the wire models (:func:`openapi_document`).
+Query routes hand the raw body to the query path (:func:`~forethought.server.operations.answer`),
+which answers on the event loop what the graph holds; expansions run in the thread pool. The
+OpenAPI document is generated from the wire models (:func:`openapi_document`).
 """
 
 from __future__ import annotations
@@ -40,18 +40,17 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from forethought import __version__
 from forethought.errors import ForethoughtError
+from forethought.server.encoding import Reply
 from forethought.server.errors import (
     ForbiddenError,
     PayloadTooLargeError,
     UnauthorizedError,
 )
 from forethought.server.metrics import CONTENT_TYPE, ServiceMetrics
-from forethought.server.operations import media_kind, prepare
+from forethought.server.operations import answer, media_kind
 from forethought.server.problems import problem_bytes, problem_for, problem_from_validation
 from forethought.server.registry import ScenarioRegistry
-from forethought.server.runtime import ScenarioRuntime
 from forethought.server.settings import ServiceSettings, get_settings
-from forethought.server.simulator_runtime import SimulatorRuntime
 from forethought_client import wire
 from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
@@ -378,31 +377,12 @@ def _add_examples(document: dict[str, Any]) -> None:
 # and the OpenAPI parameter is declared by hand.
 
 
-async def _runtime(registry: ScenarioRegistry, scenario: str) -> ScenarioRuntime | SimulatorRuntime:
-    entry = registry.entry(scenario)
-    if entry.runtime_key is not None:
-        cached = registry.cached_runtime(entry)
-        if cached is not None:
-            return cached
-    return await run_in_threadpool(registry.runtime, scenario)
-
-
 async def _query(operation: str, request: Request) -> Response:
-    scenario: str = request.path_params["scenario"]
-    state = request.app.state
-    registry: ScenarioRegistry = state.registry
-    metrics: ServiceMetrics = state.metrics
     body = await request.body()
-    media_type = request.headers.get("content-type")
-    replies = registry.replies
-    generation = replies.generation
-    reply = replies.get(scenario, operation, media_type, body)
-    if reply is None:
-        runtime = await _runtime(registry, scenario)
-        prepared = prepare(runtime, operation, body, media_type, registry.settings.max_batch)
-        reply = prepared.answer if prepared.answer is not None else await run_in_threadpool(prepared.finish)
-        replies.put(scenario, operation, media_type, body, reply, generation)
-    metrics.count(scenario, reply.by_source, reply.n_safe, reply.n_unsafe)
+    scenario: str = request.path_params["scenario"]
+    reply = answer(request.app.state.registry, scenario, operation, body, request.headers.get("content-type"))
+    if not isinstance(reply, Reply):  # expands states or rebuilds the scenario: off the loop
+        reply = await run_in_threadpool(reply)
     return Response(reply.payload, media_type=reply.media_type)
 
 

@@ -1,4 +1,4 @@
-"""Derived data, cached: imagined graphs on disk and bounded LRUs in memory.
+"""Derived data, cached: imagined graphs on disk, bounded LRUs and the reply cache in memory.
 
 A graph is keyed by a content hash of what it is derived from (:func:`graph_key`), so replicas
 with the same configuration build, share and trust the same files. Files are written atomically
@@ -20,6 +20,7 @@ import shutil
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
+from contextlib import suppress
 from pathlib import Path
 from typing import Generic, Literal, TypeVar
 
@@ -28,6 +29,7 @@ from numpy.typing import NDArray
 
 from forethought.errors import ArtifactError, ArtifactFormatError
 from forethought.graph.imagined_graph import ImaginedGraph
+from forethought.server.encoding import Reply
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +106,63 @@ class LRU(Generic[K, V]):
 
     def __contains__(self, key: object) -> bool:
         return key in self._items
+
+
+MAX_REMEMBERED_BODY = 4096
+"""Request bodies longer than this are not kept as reply-cache keys."""
+
+
+class ReplyCache:
+    """Replies already sent for queries on graph states, by the request's exact bytes.
+
+    An agent asks about the same states again and again with the same serializer, so
+    (scenario, operation, media type, body) is a key as good as the parsed request; a hit skips
+    the scenario lookup, the parse and the graph lookup. Only answers that cannot change are
+    kept (states of the graph, not expansions), and all are dropped when a scenario is
+    registered, replaced or removed (``generation``).
+
+    Args:
+        generation: returns a number that changes whenever the scenarios do.
+        capacity: replies kept (first in, first out).
+    """
+
+    def __init__(self, generation: Callable[[], int], capacity: int) -> None:
+        self._generation = generation
+        self._seen = generation()
+        self._replies: dict[tuple[str, str, str | None, bytes], Reply] = {}
+        self.capacity = capacity
+
+    def get(self, scenario: str, operation: str, media_type: str | None, body: bytes) -> Reply | None:
+        if self._generation() != self._seen:
+            self._seen = self._generation()
+            self._replies = {}
+        return self._replies.get((scenario, operation, media_type, body))
+
+    @property
+    def generation(self) -> int:
+        """Read it before answering, and pass it to :meth:`put` with the answer."""
+        return self._generation()
+
+    def put(
+        self,
+        scenario: str,
+        operation: str,
+        media_type: str | None,
+        body: bytes,
+        reply: Reply,
+        generation: int,
+    ) -> None:
+        """Keep ``reply`` unless the scenarios changed since ``generation`` was read."""
+        if len(body) > MAX_REMEMBERED_BODY or reply.by_source.keys() != {"graph"}:
+            return
+        if generation != self._generation():  # answered by a runtime that may be gone
+            return
+        replies = self._replies
+        if len(replies) >= self.capacity:
+            # The oldest goes; another thread may have taken it (or be adding one) meanwhile.
+            with suppress(KeyError, StopIteration, RuntimeError):
+                del replies[next(iter(replies))]
+        replies[(scenario, operation, media_type, body)] = reply
 
 
 class GraphCache:

@@ -1,119 +1,105 @@
-"""The four query operations, from payload bytes to answer bytes, shared by HTTP and zenoh.
+"""The query path: a request's bytes to the reply's bytes, the same for HTTP and zenoh.
 
-An adapter calls :func:`prepare` with the operation, the body and its media type; it gets a
-:class:`Prepared` whose ``answer`` is ready when the state is in the graph (``blocking`` False),
-or must be run off the event loop / callback thread (``blocking`` True: a state is expanded).
-Both adapters send the same bytes, and errors are the same typed exceptions. Before all that,
-both ask the registry's :class:`ReplyCache`: a single query whose exact bytes were answered
-before, from the graph, is answered again without being parsed.
+An adapter calls :func:`answer` with the scenario, the operation, the body and its media type.
+It gets a :class:`~forethought.server.encoding.Reply`, ready to send, when the answer needs no
+expansion and no scenario rebuild; otherwise a :data:`Pending` function that produces the reply
+and must run off the adapter's event loop or callback thread. Either way the reply cache, the
+scenario's runtime and the metrics are taken care of here; errors are the typed exceptions the
+adapters turn into problem details.
+
+Decoding happens here (:func:`prepare`); the bytes sent come from
+:mod:`~forethought.server.encoding`; verdicts from the scenario's runtime.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from contextlib import suppress
-from functools import partial
-from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
+from forethought.server import encoding
+from forethought.server.encoding import Reply
 from forethought.server.errors import (
     BatchTooLargeError,
     MalformedRequestError,
+    PayloadTooLargeError,
     UnknownOperationError,
     UnsupportedEncodingError,
 )
-from forethought.server.runtime import Answer, MaskBatch, ScenarioRuntime
+from forethought.server.registry import ScenarioRegistry
+from forethought.server.runtime import ScenarioRuntime
 from forethought.server.simulator_runtime import SimulatorRuntime
 from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
     JSON_MEDIA_TYPE,
-    MASKS_MEDIA_TYPE,
     NEXT_BOARDS_MEDIA_TYPE,
-    NEXT_MASKS_MEDIA_TYPE,
-    SOURCES,
     IsSafeBatchRequest,
     IsSafeRequest,
     SafeActionsBatchRequest,
     SafeActionsRequest,
     WireFormatError,
     decode_boards,
-    encode_masks,
-    encode_masks_next,
 )
 
+__all__ = ["QUERY_OPERATIONS", "Pending", "answer", "media_kind", "prepare"]
+
 QUERY_OPERATIONS = ("safe-actions", "is-safe", "safe-actions/batch", "is-safe/batch")
-_SINGLE = frozenset({"safe-actions", "is-safe"})
-MAX_REMEMBERED_BODY = 4096
-"""Request bodies longer than this are not kept as reply-cache keys."""
+SINGLE_OPERATIONS = frozenset({"safe-actions", "is-safe"})
+"""The operations whose replies the reply cache keeps."""
+
+Pending = Callable[[], Reply]
+"""The rest of an answer that expands states or rebuilds a scenario: run it off the loop."""
 
 # zenoh's default encoding (no encoding set) and the usual JSON spellings all mean JSON here.
 _JSON_TYPES = frozenset({"application/json", "text/json", "zenoh/bytes", "zenoh/string", ""})
 
 
-Reply = Answer
-"""An answer's bytes, media type, and what metrics count about it."""
+def answer(
+    registry: ScenarioRegistry, scenario: str, operation: str, body: bytes, media_type: str | None
+) -> Reply | Pending:
+    """Answer one query: the reply now, or the :data:`Pending` work that makes it.
 
+    A single query whose exact bytes were answered from the graph before comes from the reply
+    cache without being parsed. Every reply, now or pending, is counted in the metrics.
 
-class Prepared(NamedTuple):
-    """A decoded request: ``answer`` now, or ``finish()`` (blocking) when ``answer`` is None."""
-
-    answer: Reply | None
-    finish: Callable[[], Reply]
-
-
-class ReplyCache:
-    """Replies already sent for single queries on graph states, by the request's exact bytes.
-
-    An agent asks about the same states again and again with the same serializer, so
-    (scenario, operation, media type, body) is a key as good as the parsed request; a hit skips
-    the scenario lookup, the parse and the graph lookup. Only answers that cannot change are
-    kept (states of the graph, not expansions), and all are dropped when a scenario is
-    registered, replaced or removed (``generation``).
-
-    Args:
-        generation: returns a number that changes whenever the scenarios do.
-        capacity: replies kept (first in, first out).
+    Raises:
+        UnknownScenarioError, UnknownOperationError, UnsupportedEncodingError,
+        MalformedRequestError, PayloadTooLargeError, BatchTooLargeError,
+        pydantic.ValidationError, InvalidInputError (and its subclasses); a pending function
+        raises these too, and ScenarioNotReadyError.
     """
+    replies = registry.replies
+    generation = replies.generation  # read before answering: a reply is kept only if it held
+    seen = replies.get(scenario, operation, media_type, body)
+    if seen is not None:
+        return _counted(registry, scenario, seen)
+    limit = registry.settings.max_body_bytes
+    if len(body) > limit:
+        raise PayloadTooLargeError(f"the body is over the limit of {limit} bytes")
 
-    def __init__(self, generation: Callable[[], int], capacity: int) -> None:
-        self._generation = generation
-        self._seen = generation()
-        self._replies: dict[tuple[str, str, str | None, bytes], Reply] = {}
-        self.capacity = capacity
+    def done(reply: Reply) -> Reply:
+        if operation in SINGLE_OPERATIONS:
+            replies.put(scenario, operation, media_type, body, reply, generation)
+        return _counted(registry, scenario, reply)
 
-    def get(self, scenario: str, operation: str, media_type: str | None, body: bytes) -> Reply | None:
-        if self._generation() != self._seen:
-            self._seen = self._generation()
-            self._replies = {}
-        return self._replies.get((scenario, operation, media_type, body))
+    max_batch = registry.settings.max_batch
+    runtime = registry.cached_runtime(registry.entry(scenario))
+    if runtime is None:  # evicted or not ready: the registry rebuilds it or says why, off the loop
+        return lambda: done(_now(prepare(registry.runtime(scenario), operation, body, media_type, max_batch)))
+    prepared = prepare(runtime, operation, body, media_type, max_batch)
+    if isinstance(prepared, Reply):
+        return done(prepared)
+    return lambda: done(prepared())
 
-    @property
-    def generation(self) -> int:
-        """Read it before answering, and pass it to :meth:`put` with the answer."""
-        return self._generation()
 
-    def put(
-        self,
-        scenario: str,
-        operation: str,
-        media_type: str | None,
-        body: bytes,
-        reply: Reply,
-        generation: int,
-    ) -> None:
-        """Keep ``reply`` unless the scenarios changed since ``generation`` was read."""
-        if operation not in _SINGLE or len(body) > MAX_REMEMBERED_BODY or reply.by_source.keys() != {"graph"}:
-            return
-        if generation != self._generation():  # answered by a runtime that may be gone
-            return
-        replies = self._replies
-        if len(replies) >= self.capacity:
-            # The oldest goes; another thread may have taken it (or be adding one) meanwhile.
-            with suppress(KeyError, StopIteration, RuntimeError):
-                del replies[next(iter(replies))]
-        replies[(scenario, operation, media_type, body)] = reply
+def _now(prepared: Reply | Pending) -> Reply:
+    return prepared if isinstance(prepared, Reply) else prepared()
+
+
+def _counted(registry: ScenarioRegistry, scenario: str, reply: Reply) -> Reply:
+    registry.metrics.count(scenario, reply.by_source, reply.n_safe, reply.n_unsafe)
+    return reply
 
 
 def media_kind(media_type: str | None, binary_ok: bool) -> str:
@@ -131,39 +117,14 @@ def media_kind(media_type: str | None, binary_ok: bool) -> str:
     )
 
 
-def _by_source(codes: NDArray[np.uint8]) -> dict[str, int]:
-    counts = np.bincount(codes, minlength=len(SOURCES)).tolist()
-    return {name: n for name, n in zip(SOURCES, counts, strict=True) if n}
-
-
-def _check_batch_size(count: int, max_batch: int) -> None:
-    if count > max_batch:
-        raise BatchTooLargeError(f"{count} states in one batch; the limit is {max_batch}")
-
-
-def _decode_binary(body: bytes, max_batch: int) -> NDArray[np.uint8]:
-    try:
-        return decode_boards(body)
-    except WireFormatError as exc:
-        raise MalformedRequestError(str(exc)) from exc
-
-
-def _mask_reply(runtime: ScenarioRuntime, batch: MaskBatch, binary: bool) -> Reply:
-    n_safe = runtime.count_safe(batch)
-    total = batch.masks.size
-    payload = encode_masks(batch.masks, batch.sources) if binary else runtime.masks_json(batch)
-    media = MASKS_MEDIA_TYPE if binary else JSON_MEDIA_TYPE
-    return Reply(payload, media, _by_source(batch.sources), n_safe, total - n_safe)
-
-
 def prepare(
     runtime: ScenarioRuntime | SimulatorRuntime,
     operation: str,
     body: bytes,
     media_type: str | None,
     max_batch: int,
-) -> Prepared:
-    """Decode ``body`` for ``operation`` and answer it if that needs no expansion.
+) -> Reply | Pending:
+    """Decode ``body`` for ``operation`` (errors now) and answer it if that needs no expansion.
 
     Raises:
         UnknownOperationError, UnsupportedEncodingError, MalformedRequestError,
@@ -175,19 +136,22 @@ def prepare(
         )
     if isinstance(runtime, SimulatorRuntime):  # the query carries a simulator state
         media_kind(media_type, binary_ok=False)
-        simulated = runtime.prepare(operation, body)
-        return Prepared(simulated.answer, simulated.finish)
-    if operation in _SINGLE:
+        return runtime.prepare(operation, body)
+    if operation == "safe-actions":
         media_kind(media_type, binary_ok=False)
-        if operation == "safe-actions":
-            single = SafeActionsRequest.model_validate_json(body)
-            found = runtime.safe_actions_cached(single.board, single.witness)
-            finish: Callable[[], Reply] = partial(runtime.safe_actions, single.board, single.witness)
-        else:
-            one = IsSafeRequest.model_validate_json(body)
-            found = runtime.is_safe_cached(one.board, one.action, one.witness)
-            finish = partial(runtime.is_safe, one.board, one.action, one.witness)
-        return Prepared(found, finish)
+        single = SafeActionsRequest.model_validate_json(body)
+        node, key = runtime.locate(single.board)
+        if node is not None:
+            return runtime.state_reply(node, single.witness, key)
+        return lambda: runtime.safe_actions(single.board, single.witness)
+    if operation == "is-safe":
+        media_kind(media_type, binary_ok=False)
+        one = IsSafeRequest.model_validate_json(body)
+        runtime.check_action(one.action)
+        node, key = runtime.locate(one.board)
+        if node is not None:
+            return runtime.action_reply(node, one.action, one.witness, key)
+        return lambda: runtime.is_safe(one.board, one.action, one.witness)
     if operation == "safe-actions/batch":
         return _prepare_masks(runtime, body, media_type, max_batch)
     if operation == "is-safe/batch":
@@ -195,64 +159,62 @@ def prepare(
         many = IsSafeBatchRequest.model_validate_json(body)
         _check_batch_size(len(many.boards), max_batch)
         boards = runtime.check_boards(many.boards)
-
-        def judge() -> Reply:
-            payload, sources, n_safe = runtime.is_safe_batch(boards, many.actions)
-            return Reply(payload, JSON_MEDIA_TYPE, _by_source(sources), n_safe, len(boards) - n_safe)
-
-        return Prepared(judge() if np.all(runtime.nodes_of(boards) >= 0) else None, judge)
+        actions = runtime.check_actions(many.actions)
+        nodes = runtime.node_ids(boards)
+        if np.all(nodes >= 0):
+            return runtime.is_safe_batch(boards, nodes, actions)
+        return lambda: runtime.is_safe_batch(boards, nodes, actions)
     raise UnknownOperationError(f"no operation {operation!r}; operations: {list(QUERY_OPERATIONS)}")
 
 
-def _next_reply(runtime: ScenarioRuntime, boards: NDArray[np.uint8], in_graph: bool) -> Reply:
-    verdicts = runtime.verdict_arrays(boards, in_graph)
-    codes = np.array([SOURCES.index(s) for s in verdicts.sources], dtype=np.uint8)
-    payload = encode_masks_next(verdicts.safe_masks, codes, verdicts.has_next, verdicts.next_boards)
-    n_safe = int(np.count_nonzero(verdicts.safe_masks))
-    return Reply(payload, NEXT_MASKS_MEDIA_TYPE, _by_source(codes), n_safe, verdicts.safe_masks.size - n_safe)
+def _check_batch_size(count: int, max_batch: int) -> None:
+    if count > max_batch:
+        raise BatchTooLargeError(f"{count} states in one batch; the limit is {max_batch}")
 
 
-def _prepare_masks(runtime: ScenarioRuntime, body: bytes, media_type: str | None, max_batch: int) -> Prepared:
+def _decode_boards(body: bytes, max_batch: int) -> NDArray[np.uint8]:
+    """Binary boards (FTB1), the batch's size checked against ``max_batch``."""
+    try:
+        boards = decode_boards(body)
+    except WireFormatError as exc:
+        raise MalformedRequestError(str(exc)) from exc
+    _check_batch_size(len(boards), max_batch)
+    return boards
+
+
+def _prepare_masks(
+    runtime: ScenarioRuntime, body: bytes, media_type: str | None, max_batch: int
+) -> Reply | Pending:
     kind = media_kind(media_type, binary_ok=True)
-    if kind == "binary-next":
-        raw = _decode_binary(body, max_batch)
-        _check_batch_size(len(raw), max_batch)
-        joined = runtime.masks_next_cached(raw)  # every board a graph state: rows joined
-        if joined is not None:
-            return Prepared(joined, lambda: joined)
-        boards = runtime.check_boards(raw)
-        if np.all(runtime.nodes_of(boards) >= 0):
-            done = _next_reply(runtime, boards, in_graph=True)
-            return Prepared(done, lambda: done)
-        return Prepared(None, partial(_next_reply, runtime, boards, False))
-    binary = kind == "binary"
-    if binary:
-        raw = _decode_binary(body, max_batch)
-        _check_batch_size(len(raw), max_batch)
-        boards = runtime.check_boards(raw)
-        detail, witness = "mask", False
-    else:
+    detail, witness = "mask", False
+    if kind == "json":
         request = SafeActionsBatchRequest.model_validate_json(body)
         _check_batch_size(len(request.boards), max_batch)
         boards = runtime.check_boards(request.boards)
         detail, witness = request.detail, request.witness
-    batch = runtime.masks_cached(boards)
-    if detail == "full":
+    else:
+        boards = runtime.check_boards(_decode_boards(body, max_batch))
+    nodes = runtime.node_ids(boards)
+    if detail == "full":  # every state's whole answer: always off the loop
 
         def full() -> Reply:
-            done = runtime.complete(boards, batch)
-            states = runtime.states_full(boards, witness)
-            reply = _mask_reply(runtime, done, False)
-            return Reply(
-                runtime.masks_json(done, states),
-                JSON_MEDIA_TYPE,
-                reply.by_source,
-                reply.n_safe,
-                reply.n_unsafe,
-            )
+            masks, sources = runtime.masks(boards, nodes)
+            return encoding.masks_json(runtime.name, masks, sources, runtime.states(boards, nodes, witness))
 
-        return Prepared(None, full)
-    if len(batch.pending):
-        return Prepared(None, lambda: _mask_reply(runtime, runtime.complete(boards, batch), binary))
-    done = _mask_reply(runtime, batch, binary)
-    return Prepared(done, lambda: done)
+        return full
+    if kind == "binary-next":
+
+        def make() -> Reply:
+            return encoding.masks_next(runtime.verdict_arrays(boards, nodes))
+
+    elif kind == "binary":
+
+        def make() -> Reply:
+            return encoding.masks_binary(*runtime.masks(boards, nodes))
+
+    else:
+
+        def make() -> Reply:
+            return encoding.masks_json(runtime.name, *runtime.masks(boards, nodes))
+
+    return make() if np.all(nodes >= 0) else make

@@ -20,11 +20,10 @@ from forethought.envs.base import ACTION_NAMES, GridWorldEnv
 from forethought.errors import ConfigurationError, ForethoughtError, InvalidInputError
 from forethought.graph.build import BuildConfig, build_graph
 from forethought.oracle import Oracle
-from forethought.server.cache import LRU, GraphCache, graph_key
+from forethought.server.cache import LRU, GraphCache, ReplyCache, graph_key
 from forethought.server.errors import ScenarioExistsError, ScenarioNotReadyError, UnknownScenarioError
 from forethought.server.jobs import BuildJobs, JobProgress
 from forethought.server.metrics import ServiceMetrics
-from forethought.server.operations import ReplyCache
 from forethought.server.runtime import ScenarioRuntime
 from forethought.server.scenarios import baselines_from_spec, configured_specs, semantics, start_board
 from forethought.server.settings import ServiceSettings

@@ -14,17 +14,15 @@ Operations: ``safe-actions`` (:class:`StateSafeActionsRequest`) and ``is-safe``
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
 
 from forethought.car_racing.lookahead import Judgement, Lookahead, LookaheadConfig
 from forethought.car_racing.tracks import TrackCache
 from forethought.car_racing.world import ACTION_NAMES, ENV_ID
 from forethought.errors import ConfigurationError
+from forethought.server.encoding import Reply, response_reply
 from forethought.server.errors import UnknownOperationError
-from forethought.server.runtime import Answer
 from forethought.validation import check_action
 from forethought_client.wire import (
-    JSON_MEDIA_TYPE,
     ActionVerdict,
     IsSafeResponse,
     NamedSpec,
@@ -71,11 +69,6 @@ def check_simulator_spec(spec: ScenarioSpec) -> None:
         )
 
 
-class _Prepared(NamedTuple):
-    answer: Answer | None
-    finish: Callable[[], Answer]
-
-
 class SimulatorRuntime:
     """Answers one simulator scenario's queries (thread-safe: worlds are locked per track)."""
 
@@ -90,19 +83,20 @@ class SimulatorRuntime:
             LookaheadConfig.of(model), TrackCache(model.track_cache, model.rebuild_interval)
         )
 
-    def prepare(self, operation: str, body: bytes) -> _Prepared:
-        """Decode the query (errors now); the lookahead runs in ``finish`` (off the event loop)."""
+    def prepare(self, operation: str, body: bytes) -> Callable[[], Reply]:
+        """Decode the query (errors now); the lookahead runs in the function returned (off the
+        event loop)."""
         if operation == "safe-actions":
             many = StateSafeActionsRequest.model_validate_json(body)
             for i, a in enumerate(many.plan or ()):
                 check_action(a, len(ACTION_NAMES), f"plan.{i}")
-            return _Prepared(None, lambda: self._safe_actions(many))
+            return lambda: self._safe_actions(many)
         if operation == "is-safe":
             one = StateIsSafeRequest.model_validate_json(body)
             check_action(one.action, len(ACTION_NAMES))
             for i, a in enumerate(one.plan or ()):
                 check_action(a, len(ACTION_NAMES), f"plan.{i}")
-            return _Prepared(None, lambda: self._is_safe(one))
+            return lambda: self._is_safe(one)
         raise UnknownOperationError(
             f"scenario {self.name!r} is a simulator scenario: it answers 'safe-actions' and 'is-safe' "
             f"on one state, not {operation!r}"
@@ -120,23 +114,23 @@ class SimulatorRuntime:
             witness=list(judgement.witness) if witness and judgement.witness is not None else None,
         )
 
-    def _safe_actions(self, request: StateSafeActionsRequest) -> Answer:
+    def _safe_actions(self, request: StateSafeActionsRequest) -> Reply:
         judgements = self.lookahead.judge_all(request.state, plan=request.plan)
-        verdicts = [self._verdict(j, request.witness) for j in judgements]
-        mask = [int(j.safe) for j in judgements]
-        payload = SafeActionsResponse(
-            scenario=self.name, source="expanded", safe_mask=mask, actions=verdicts
-        ).model_dump_json()
-        n_safe = sum(mask)
-        return Answer(payload.encode(), JSON_MEDIA_TYPE, {"expanded": 1}, n_safe, len(mask) - n_safe)
+        return response_reply(
+            SafeActionsResponse(
+                scenario=self.name,
+                source="expanded",
+                safe_mask=[int(j.safe) for j in judgements],
+                actions=[self._verdict(j, request.witness) for j in judgements],
+            )
+        )
 
-    def _is_safe(self, request: StateIsSafeRequest) -> Answer:
+    def _is_safe(self, request: StateIsSafeRequest) -> Reply:
         judgement = self.lookahead.judge(request.state, request.action, request.plan)
-        payload = IsSafeResponse(
-            scenario=self.name, source="expanded", verdict=self._verdict(judgement, request.witness)
-        ).model_dump_json()
-        return Answer(
-            payload.encode(), JSON_MEDIA_TYPE, {"expanded": 1}, int(judgement.safe), int(not judgement.safe)
+        return response_reply(
+            IsSafeResponse(
+                scenario=self.name, source="expanded", verdict=self._verdict(judgement, request.witness)
+            )
         )
 
     def semantics(self) -> str:

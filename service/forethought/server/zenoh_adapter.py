@@ -15,8 +15,9 @@ One queryable on ``<prefix>/**``, declared *complete* once the configured scenar
 so a ``get`` reaches one ready replica. Every reply carries the replica id as its attachment.
 Errors are ``reply_err`` with the HTTP adapter's problem body (``application/problem+json``).
 
-The callback stays short: a state in the graph is answered from the encoded-answer cache on
-zenoh's thread; anything that expands a state is handed to a small thread pool.
+The callback stays short: the query path (:func:`~forethought.server.operations.answer`) answers
+a state in the graph on zenoh's thread; anything that expands a state is handed to a small
+thread pool.
 """
 
 from __future__ import annotations
@@ -31,13 +32,10 @@ from typing import Any
 import zenoh
 
 from forethought.errors import ConfigurationError
-from forethought.server.errors import (
-    BadKeyExpressionError,
-    PayloadTooLargeError,
-    UnknownOperationError,
-)
+from forethought.server.encoding import Reply
+from forethought.server.errors import BadKeyExpressionError, UnknownOperationError
 from forethought.server.metrics import ServiceMetrics
-from forethought.server.operations import Prepared, Reply, prepare
+from forethought.server.operations import Pending, answer
 from forethought.server.problems import problem_bytes, problem_for
 from forethought.server.registry import ScenarioRegistry
 from forethought.server.settings import ServiceSettings
@@ -60,7 +58,6 @@ _ENCODINGS = {
     NEXT_MASKS_MEDIA_TYPE: zenoh.Encoding(NEXT_MASKS_MEDIA_TYPE),
 }
 _PROBLEM = zenoh.Encoding(PROBLEM_MEDIA_TYPE)
-_ROUTES_KEPT = 4096  # parsed keys remembered (scenarios x operations; a bound against key floods)
 
 
 def session_config(
@@ -124,8 +121,6 @@ class ZenohAdapter:
         self._queryable: Any = None
         self._token: Any = None
         self._closed = False
-        self._routes: dict[str, tuple[str | None, str]] = {}
-        self._replies = registry.replies
         self._observers = {
             op: metrics.observer("zenoh", _metric_name(op)) for op in (*OPERATIONS, "scenarios")
         }
@@ -174,14 +169,6 @@ class ZenohAdapter:
             self._session = None
 
     # -- the callback ------------------------------------------------------------------------------
-    def _route(self, key: str) -> tuple[str | None, str]:
-        route = self._routes.get(key)
-        if route is None:
-            route = self._parse_key(key)
-            if len(self._routes) < _ROUTES_KEPT:
-                self._routes[key] = route
-        return route
-
     def _parse_key(self, key: str) -> tuple[str | None, str]:
         if "*" in key or "$" in key:
             raise BadKeyExpressionError(
@@ -205,7 +192,7 @@ class ZenohAdapter:
         started = time.perf_counter()
         operation = "unmatched"
         try:
-            scenario, operation = self._route(str(query.key_expr))
+            scenario, operation = self._parse_key(str(query.key_expr))
             if scenario is None:
                 listing = ScenarioList(scenarios=[self.registry.describe(n) for n in self.registry.names()])
                 self._reply(query, listing.model_dump_json().encode(), JSON_MEDIA_TYPE, operation, started)
@@ -217,55 +204,20 @@ class ZenohAdapter:
             payload = query.payload
             body = payload.to_bytes() if payload is not None else b""
             encoding = str(query.encoding) if query.encoding is not None else None
-            generation = self._replies.generation
-            seen = self._replies.get(scenario, operation, encoding, body)
-            if seen is not None:
-                self._send(query, scenario, seen, operation, started)
-                return
-            if len(body) > self.settings.max_body_bytes:
-                raise PayloadTooLargeError(
-                    f"the body is over the limit of {self.settings.max_body_bytes} bytes"
-                )
-            runtime = self.registry.cached_runtime(self.registry.entry(scenario))
-            if runtime is None:  # evicted or not ready: the registry decides, off this thread
-                self._pool.submit(self._slow, query, scenario, operation, body, encoding, started)
-                return
-            prepared = prepare(runtime, operation, body, encoding, self.settings.max_batch)
-            if prepared.answer is None:
-                self._pool.submit(self._finish, query, runtime.name, prepared, operation, started)
-                return
-            self._replies.put(scenario, operation, encoding, body, prepared.answer, generation)
-            self._send(query, runtime.name, prepared.answer, operation, started)
+            reply = answer(self.registry, scenario, operation, body, encoding)
+            if isinstance(reply, Reply):
+                self._reply(query, reply.payload, reply.media_type, operation, started)
+            else:  # expands states or rebuilds the scenario: off zenoh's thread
+                self._pool.submit(self._finish, query, reply, operation, started)
         except Exception as exc:  # every error goes back to the caller as a problem
             self._reply_error(query, exc, operation, started)
 
-    def _slow(
-        self,
-        query: zenoh.Query,
-        scenario: str,
-        operation: str,
-        body: bytes,
-        encoding: str | None,
-        started: float,
-    ) -> None:
+    def _finish(self, query: zenoh.Query, pending: Pending, operation: str, started: float) -> None:
         try:
-            runtime = self.registry.runtime(scenario)
-            prepared = prepare(runtime, operation, body, encoding, self.settings.max_batch)
-            self._finish(query, runtime.name, prepared, operation, started)
+            reply = pending()
+            self._reply(query, reply.payload, reply.media_type, operation, started)
         except Exception as exc:
             self._reply_error(query, exc, operation, started)
-
-    def _finish(
-        self, query: zenoh.Query, scenario: str, prepared: Prepared, operation: str, started: float
-    ) -> None:
-        try:
-            self._send(query, scenario, prepared.finish(), operation, started)
-        except Exception as exc:
-            self._reply_error(query, exc, operation, started)
-
-    def _send(self, query: zenoh.Query, scenario: str, reply: Reply, operation: str, started: float) -> None:
-        self.metrics.count(scenario, reply.by_source, reply.n_safe, reply.n_unsafe)
-        self._reply(query, reply.payload, reply.media_type, operation, started)
 
     def _reply(
         self, query: zenoh.Query, payload: bytes, media_type: str, operation: str, started: float
