@@ -47,20 +47,51 @@ def post_request(path: str, body: bytes, content_type: str, port: int) -> bytes:
 
 
 class RawHTTP:
-    """One keep-alive connection; sends prebuilt requests, reads Content-Length responses."""
+    """One keep-alive connection; sends prebuilt requests, reads Content-Length responses.
+
+    A server closes a kept-alive connection that sat idle past its keep-alive timeout (uvicorn's
+    is 5 s), as one does while another phase of the bench runs. A request whose connection turns
+    out closed before any byte of its response came is sent once more on a fresh connection
+    (the bench's requests are all queries: sending one twice changes nothing).
+    """
 
     def __init__(self, port: int) -> None:
-        self.sock = socket.create_connection(("127.0.0.1", port))
+        self.port = port
+        self.reconnects = 0
+        """Fresh connections opened because the server had closed the kept-alive one."""
+        self._connect()
+
+    def _connect(self) -> None:
+        self.sock = socket.create_connection(("127.0.0.1", self.port))
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._buffer = b""
 
     def request(self, raw: bytes) -> tuple[int, bytes]:
-        self.sock.sendall(raw)
+        try:
+            return self._exchange(raw)
+        except _StaleConnection:
+            self.sock.close()
+            self._connect()
+            self.reconnects += 1
+            return self._exchange(raw)
+
+    def _exchange(self, raw: bytes) -> tuple[int, bytes]:
         buffer = self._buffer
+        try:
+            self.sock.sendall(raw)
+            if b"\r\n\r\n" not in buffer:
+                first = self.sock.recv(65536)
+                if not first and not buffer:
+                    raise _StaleConnection
+                buffer += first
+        except (BrokenPipeError, ConnectionResetError) as exc:
+            if buffer:
+                raise
+            raise _StaleConnection from exc
         while b"\r\n\r\n" not in buffer:
             chunk = self.sock.recv(65536)
             if not chunk:
-                raise ConnectionError("the server closed the connection")
+                raise ConnectionError("the server closed the connection in the middle of a response")
             buffer += chunk
         head, _, rest = buffer.partition(b"\r\n\r\n")
         lines = head.split(b"\r\n")
@@ -73,13 +104,17 @@ class RawHTTP:
         while len(rest) < length:
             chunk = self.sock.recv(max(65536, length - len(rest)))
             if not chunk:
-                raise ConnectionError("the server closed the connection")
+                raise ConnectionError("the server closed the connection in the middle of a response")
             rest += chunk
         self._buffer = rest[length:]
         return status, rest[:length]
 
     def close(self) -> None:
         self.sock.close()
+
+
+class _StaleConnection(Exception):
+    """The kept-alive connection was closed by the server before this request's answer began."""
 
 
 def zenoh_session(endpoints: list[str]) -> Any:
@@ -349,6 +384,7 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
         batches = alternate({"http": http_batch, "zenoh": zenoh_batch}, args.batches)
         service_http.close()
         floor_http.close()
+        reconnects = {"service": service_http.reconnects, "floor": floor_http.reconnects}
 
         # concurrency ----------------------------------------------------------------------------
         clients, per_client = args.clients, args.per_client
@@ -374,6 +410,7 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
         },
         "states": {"reachable": len(boards), "in_graph": len(in_graph)},
         "answer_bytes": reply_bytes,
+        "http_reconnects": reconnects,
         "http_single": {
             "floor": _percentiles(http_single["floor"]),
             "service": _percentiles(http_single["service"]),
@@ -415,7 +452,9 @@ def format_table(report: dict[str, Any]) -> str:
     checks = report["checks"]
     lines = [
         f"forethought bench service — scenario {report['scenario']}, all on 127.0.0.1, "
-        f"{report['machine']['cpus']} CPUs, answer {report['answer_bytes']} bytes",
+        f"{report['machine']['cpus']} CPUs, answer {report['answer_bytes']} bytes, HTTP reconnects after "
+        f"an idle close: service {report['http_reconnects']['service']}, "
+        f"floor {report['http_reconnects']['floor']}",
         f"{'':34} {'p50 µs':>9} {'p99 µs':>9} {'vs floor':>9}  check",
     ]
     for transport, label in (("http", "HTTP "), ("zenoh", "zenoh")):
