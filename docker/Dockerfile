@@ -6,7 +6,7 @@
 # The default scenarios answer as soon as /readyz is 200; their trained models are shipped in the
 # package (service/forethought/server/defaults/); a missing one is trained at start-up into
 # FORETHOUGHT_HOME (a volume), which the start period of the healthcheck allows for.
-# tests/service/test_entrypoint.py runs the ENTRYPOINT below, exactly, and waits for readiness.
+# tests/server/test_entrypoint.py runs the ENTRYPOINT below, exactly, and waits for readiness.
 
 FROM python:3.11-slim
 

@@ -3,7 +3,7 @@
     python scripts/export_openapi.py          # write it
     python scripts/export_openapi.py --check  # exit 1 if the committed file drifted from the app
 
-tests/service/test_openapi_drift.py runs the check in CI.
+tests/server/test_openapi_drift.py runs the check in CI.
 """
 
 from __future__ import annotations
