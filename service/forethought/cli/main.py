@@ -1,4 +1,4 @@
-"""The ``forethought`` command: collect, train, graph, check, demo, bench."""
+"""The ``forethought`` command: every subcommand (the README lists them; a test compares the two)."""
 
 from __future__ import annotations
 

@@ -42,7 +42,7 @@ def write_results(results: dict[str, Any], folder: Path) -> dict[str, Path]:
 
 
 def markdown_table(results: dict[str, Any]) -> str:
-    """The results table the README shows."""
+    """The results table (results.md; docs/shielded_learning.md shows it between its results markers)."""
     lines = [
         "| world | arm | seeds | steps | final return | final performance | unsafe events (total) "
         "| interventions | steps/s | shield cost (wall) | steps per CPU s | shield cost (CPU) |",
