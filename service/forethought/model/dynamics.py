@@ -113,9 +113,8 @@ class LearnedDynamics:
 
         The cells tried are the ones below REPAIR_CONFIDENCE, at least REPAIR_MIN_CELLS and at
         most REPAIR_MAX_CELLS of the least certain; the boards are ranked by the summed log
-        probability of the values changed. Measured on Sokoban level 1 (learned model, 3 M
-        exploration steps): all 2,732 argmax boards that failed the check were repaired to the
-        exact next board. The caller must not trust a repaired edge (the builder flags it
+        probability of the values changed (how often a repair finds the exact next board:
+        docs/performance.md). The caller must not trust a repaired edge (the builder flags it
         UNCERTAIN): it lets the node be imagined, not a verdict rely on it.
 
         Returns:

@@ -67,9 +67,9 @@ class A2CConfig:
     """What replaces the agent's unsafe decision: ``"order"``, the first safe action in the
     lookahead's braking-first order; ``"policy"``, the safe action the policy prefers most;
     ``"value"``, the safe action whose imagined next frame the critic values most (the paper's
-    rule). Measured over 24 episodes with the experiment's lookahead (16 rollouts per action),
-    braking-first did best (docs/car_racing.md): the critic's choice mostly coasts, and a car
-    that coasts into the turns with so short a search is left parked earlier."""
+    rule). The default is braking-first, the one that did best with the experiment's lookahead
+    (docs/car_racing.md): the critic's choice mostly coasts, and a car that coasts into the turns
+    with so short a search is left parked earlier."""
     mask_policy: bool = False
     """Judge all five actions at each decision and let the policy sample among the safe ones only
     (the unsafe masked out of its softmax, in acting and in the loss, as MaskablePPO does): the
