@@ -49,3 +49,16 @@ def test_a_request_after_the_server_closed_the_idle_connection_is_sent_again(flo
         assert client.reconnects == 1
     finally:
         client.close()
+
+
+def test_the_floor_parses_a_body_padded_to_the_binary_requests_length(floor_port: int) -> None:
+    # The masks-next phase sends the HTTP floor a single query's body padded with spaces to the
+    # length of the service's binary request: JSON allows the trailing whitespace.
+    client = RawHTTP(floor_port)
+    try:
+        padded = BODY.ljust(600)
+        assert client.request(post_request("/floor", padded, "application/json", floor_port)) == (200, REPLY)
+        status, _ = client.request(post_request("/floor", b"\x00" * 600, "application/json", floor_port))
+        assert status != 200  # the floor does parse: bytes that are not JSON are refused
+    finally:
+        client.close()

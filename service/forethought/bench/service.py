@@ -8,9 +8,11 @@ Started as separate processes (so the clients do not share the servers' interpre
   service does.
 
 Measured: single safe-actions queries (p50, p99) with a raw keep-alive HTTP client and with
-zenoh ``get``, floors and service in alternating blocks; batches of 1,024 states in the binary
-encoding (states/s); then N concurrent client processes x M queries on each transport (errors,
-p50, p99). The states queried are the scenario's reachable states that its graph holds.
+zenoh ``get``, floors and service in alternating blocks; masks-next queries (batches of 16
+binary boards answered with their masks and next boards, the shielded learner's per-step query;
+p50, p99 against floors answering as many bytes); batches of 1,024 states in the binary encoding
+(states/s); then N concurrent client processes x M queries on each transport (errors, p50, p99).
+The states queried are the scenario's reachable states that its graph holds.
 """
 
 from __future__ import annotations
@@ -143,6 +145,20 @@ def wait_zenoh(session: Any, key: str, payload: bytes, encoding: Any, timeout: f
     raise RuntimeError(f"no zenoh answer on {key} after {timeout:.0f} s")
 
 
+def _wait_floor(port: int, request: bytes, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            probe = RawHTTP(port)
+            probe.request(request)
+            probe.close()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 # -- measurements -----------------------------------------------------------------------------------
 def _percentiles(latencies: Sequence[float]) -> dict[str, float]:
     array = np.asarray(latencies, dtype=np.float64) * 1e6
@@ -242,12 +258,20 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
     import zenoh
 
     from forethought.pipeline import default_home
-    from forethought_client.wire import BOARDS_MEDIA_TYPE, decode_masks, encode_boards
+    from forethought_client.wire import (
+        BOARDS_MEDIA_TYPE,
+        NEXT_BOARDS_MEDIA_TYPE,
+        decode_masks,
+        decode_masks_next,
+        encode_boards,
+    )
 
     http_port, zenoh_port = free_port(), free_port()
     floor_http_port, floor_zenoh_port = free_port(), free_port()
+    next_floor_http_port, next_floor_zenoh_port = free_port(), free_port()
     service_zenoh = f"tcp/127.0.0.1:{zenoh_port}"
     floor_zenoh = f"tcp/127.0.0.1:{floor_zenoh_port}"
+    next_floor_zenoh = f"tcp/127.0.0.1:{next_floor_zenoh_port}"
     home = Path(args.home or default_home()).resolve()
     folder = Path(tempfile.mkdtemp(prefix="forethought-bench-"))
     serve = [sys.executable, "-m", "forethought.cli.main", "serve", "--port", str(http_port)]
@@ -257,7 +281,7 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
         for file in args.scenario_files:
             serve += ["--scenarios", str(Path(file).resolve())]
     processes: list[Process] = []
-    session = None
+    session = next_session = None
     try:
         log(f"starting the service (HTTP {http_port}, zenoh {service_zenoh}); logs in {folder}")
         service = start("service", serve, folder, {"FORETHOUGHT_LOG_LEVEL": "warning"})
@@ -284,29 +308,35 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
         status, answer = describe.request(
             post_request(f"{path}/safe-actions", bodies[0], "application/json", http_port)
         )
-        describe.close()
         reply_bytes = len(answer)
+        next_size = args.next_batch_size
+        next_rng = np.random.default_rng(1)
+        next_batches = [in_graph[next_rng.integers(0, len(in_graph), next_size)] for _ in range(64)]
+        next_binary = [encode_boards(b) for b in next_batches]
+        status, next_answer = describe.request(
+            post_request(f"{path}/safe-actions/batch", next_binary[0], NEXT_BOARDS_MEDIA_TYPE, http_port)
+        )
+        describe.close()
+        next_masks, next_sources, _, _ = decode_masks_next(next_answer)
+        if status != 200 or next_masks.shape[0] != next_size or set(next_sources) != {"graph"}:
+            raise RuntimeError(f"masks-next: unexpected answer {next_answer[:200]!r}")
+        next_reply_bytes = len(next_answer)
 
-        processes.append(
-            start("floor-http", [sys.executable, "-m", "forethought.bench.floors", "http", "--port",
-                                 str(floor_http_port), "--reply-bytes", str(reply_bytes)], folder)
-        )  # fmt: skip
-        processes.append(
-            start("floor-zenoh", [sys.executable, "-m", "forethought.bench.floors", "zenoh", "--listen",
-                                  floor_zenoh, "--reply-bytes", str(reply_bytes)], folder)
-        )  # fmt: skip
-        floor_request = post_request("/floor", bodies[0], "application/json", floor_http_port)
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                probe = RawHTTP(floor_http_port)
-                probe.request(floor_request)
-                probe.close()
-                break
-            except OSError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)
+        # Two floor pairs: one answers as many bytes as a single query's reply, one as a masks-next
+        # reply (each floor's reply size is fixed).
+        floors = [("floor", floor_http_port, floor_zenoh, reply_bytes),
+                  ("next-floor", next_floor_http_port, next_floor_zenoh, next_reply_bytes)]  # fmt: skip
+        for name, port, listen, size in floors:
+            processes.append(
+                start(f"{name}-http", [sys.executable, "-m", "forethought.bench.floors", "http", "--port",
+                                       str(port), "--reply-bytes", str(size)], folder)
+            )  # fmt: skip
+            processes.append(
+                start(f"{name}-zenoh", [sys.executable, "-m", "forethought.bench.floors", "zenoh",
+                                        "--listen", listen, "--reply-bytes", str(size)], folder)
+            )  # fmt: skip
+        for _, port, _, _ in floors:
+            _wait_floor(port, post_request("/floor", bodies[0], "application/json", port))
         json_encoding = zenoh.Encoding.APPLICATION_JSON
         session = zenoh_session([service_zenoh, floor_zenoh])
         key = f"forethought/v1/{args.scenario}/safe-actions"
@@ -359,6 +389,55 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
             n,
         )  # fmt: skip
 
+        # masks-next -----------------------------------------------------------------------------
+        # Binary boards in, masks and next boards out; the HTTP floor parses a single query's JSON
+        # body padded with spaces to the binary body's length, the zenoh floor gets the same bytes.
+        m, nb = args.next_queries, len(next_binary)
+        batch_key = f"forethought/v1/{args.scenario}/safe-actions/batch"
+        next_encoding = zenoh.Encoding(NEXT_BOARDS_MEDIA_TYPE)
+        service_next = [
+            post_request(f"{path}/safe-actions/batch", b, NEXT_BOARDS_MEDIA_TYPE, http_port)
+            for b in next_binary
+        ]
+        floor_next = [
+            post_request("/floor", bodies[i % k].ljust(len(b)), "application/json", next_floor_http_port)
+            for i, b in enumerate(next_binary)
+        ]
+        next_floor_http = RawHTTP(next_floor_http_port)
+
+        def http_next(client: RawHTTP, requests: list[bytes]) -> Callable[[int], bool]:
+            def ask(i: int) -> bool:
+                status, data = client.request(requests[i % nb])
+                return status == 200 and len(data) == next_reply_bytes
+
+            return ask
+
+        # A session of its own: both floor queryables declare floor/**.
+        next_session = zenoh_session([service_zenoh, next_floor_zenoh])
+        wait_zenoh(next_session, batch_key, next_binary[0], next_encoding, 60)
+        wait_zenoh(next_session, "floor/safe-actions", next_binary[0], next_encoding, 60)
+
+        def zenoh_next(target: str) -> Callable[[int], bool]:
+            def ask(i: int) -> bool:
+                ok, data = zenoh_ask(next_session, target, next_binary[i % nb], next_encoding)
+                return ok and len(data) == next_reply_bytes
+
+            return ask
+
+        log(f"masks-next queries of {next_size} boards: {m} per transport and target")
+        http_targets = {
+            "floor": http_next(next_floor_http, floor_next),
+            "service": http_next(service_http, service_next),
+        }
+        zenoh_targets = {"floor": zenoh_next("floor/safe-actions"), "service": zenoh_next(batch_key)}
+        alternate(http_targets, min(m, 500))
+        http_masks_next = alternate(http_targets, m)
+        alternate(zenoh_targets, min(m, 500))
+        zenoh_masks_next = alternate(zenoh_targets, m)
+        next_floor_http.close()
+        next_session.close()
+        next_session = None
+
         # batches --------------------------------------------------------------------------------
         size = args.batch_size
         rng = np.random.default_rng(0)
@@ -374,7 +453,6 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
             return status == 200 and decode_masks(data)[0].shape[0] == size
 
         boards_encoding = zenoh.Encoding(BOARDS_MEDIA_TYPE)
-        batch_key = f"forethought/v1/{args.scenario}/safe-actions/batch"
 
         def zenoh_batch(i: int) -> bool:
             ok, data = zenoh_ask(session, batch_key, binary[i % len(binary)], boards_encoding)
@@ -384,7 +462,10 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
         batches = alternate({"http": http_batch, "zenoh": zenoh_batch}, args.batches)
         service_http.close()
         floor_http.close()
-        reconnects = {"service": service_http.reconnects, "floor": floor_http.reconnects}
+        reconnects = {
+            "service": service_http.reconnects,
+            "floor": floor_http.reconnects + next_floor_http.reconnects,
+        }
 
         # concurrency ----------------------------------------------------------------------------
         clients, per_client = args.clients, args.per_client
@@ -393,8 +474,9 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
         log(f"{clients} concurrent clients x {per_client} queries over zenoh")
         conc_zenoh = concurrent([("zenoh", f"{service_zenoh} {key}", bodies, per_client)] * clients)
     finally:
-        if session is not None:
-            session.close()
+        for open_session in (session, next_session):
+            if open_session is not None:
+                open_session.close()
         for process in reversed(processes):
             process.stop()
 
@@ -423,6 +505,15 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
             "floor_unseen_bytes": _percentiles(zenoh_unseen["floor"]),
             "service_unseen_bytes": _percentiles(zenoh_unseen["service"]),
         },
+        "masks_next": {
+            "size": next_size,
+            "request_bytes": len(next_binary[0]),
+            "reply_bytes": next_reply_bytes,
+            **{
+                transport: {"floor": _percentiles(times["floor"]), "service": _percentiles(times["service"])}
+                for transport, times in (("http", http_masks_next), ("zenoh", zenoh_masks_next))
+            },
+        },
         "batch": {
             "size": size,
             "http": {**_percentiles(batches["http"]), "states_per_s": states_per_s(batches["http"])},
@@ -433,6 +524,8 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
     for transport in ("http", "zenoh"):
         single = report[f"{transport}_single"]
         single["ratio_p50"] = single["service"]["p50_us"] / single["floor"]["p50_us"]
+        masks_next = report["masks_next"][transport]
+        masks_next["ratio_p50"] = masks_next["service"]["p50_us"] / masks_next["floor"]["p50_us"]
     report["checks"] = {
         "http_single_p50_within_1.5x_floor": report["http_single"]["ratio_p50"] <= 1.5,
         "zenoh_single_p50_within_1.5x_floor": report["zenoh_single"]["ratio_p50"] <= 1.5,
@@ -472,6 +565,17 @@ def format_table(report: dict[str, Any]) -> str:
         lines.append(
             f"{label} safe-actions, single, new bytes {cold['p50_us']:9.0f} {cold['p99_us']:9.0f} "
             f"{cold['p50_us'] / cold_floor['p50_us']:8.2f}x  (new-bytes floor {cold_floor['p50_us']:.0f})"
+        )
+    masks_next = report["masks_next"]
+    for transport, label in (("http", "HTTP "), ("zenoh", "zenoh")):
+        row = masks_next[transport]
+        floor, service = row["floor"], row["service"]
+        floor_label = f"floor ({masks_next['reply_bytes']} bytes)"
+        lines.append(f"{label} {floor_label:<33}{floor['p50_us']:9.0f} {floor['p99_us']:9.0f}")
+        service_label = f"masks-next, {masks_next['size']} boards, binary"
+        lines.append(
+            f"{label} {service_label:<33}{service['p50_us']:9.0f} {service['p99_us']:9.0f} "
+            f"{row['ratio_p50']:8.2f}x  (informational)"
         )
     batch = report["batch"]
     lines.append(f"{'':34} {'states/s':>9} {'p50 ms':>9}")

@@ -16,6 +16,14 @@ def add_service_bench_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--single", type=int, default=4000, help="single queries per transport and target")
     group.add_argument("--batches", type=int, default=200, help="batches of --batch-size per transport")
     group.add_argument("--batch-size", type=int, default=1024)
+    group.add_argument(
+        "--next-queries", type=int, default=4000,
+        help="masks-next queries per transport and target (default 4000)",
+    )  # fmt: skip
+    group.add_argument(
+        "--next-batch-size", type=int, default=16,
+        help="boards per masks-next query (default 16, the shielded learner's vector of environments)",
+    )  # fmt: skip
     group.add_argument("--clients", type=int, default=8, help="concurrent clients (processes)")
     group.add_argument("--per-client", type=int, default=5000, help="queries per concurrent client")
     group.add_argument("--ready-timeout", type=float, default=900.0, help="seconds to wait for the service")
