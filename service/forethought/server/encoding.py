@@ -26,6 +26,7 @@ from forethought_client.wire import (
     SafeActionsResponse,
     encode_masks,
     encode_masks_next,
+    join_masks_next,
 )
 
 SOURCE_CODE = {name: code for code, name in enumerate(SOURCES)}
@@ -133,6 +134,20 @@ def masks_next(verdicts: BatchVerdicts) -> Reply:
     masks = verdicts.safe_masks
     payload = encode_masks_next(masks, codes, verdicts.has_next, verdicts.next_boards)
     return Reply(payload, NEXT_MASKS_MEDIA_TYPE, by_source(codes), *_mask_counts(masks))
+
+
+NextRow = tuple[bytes, bytes, bytes]
+"""One graph node's masks-next row, encoded: its (A,) mask, (A,) has-next flags, (A, H, W) next boards."""
+
+
+def masks_next_joined(shape: tuple[int, int, int], rows: list[NextRow], n_safe: int) -> Reply:
+    """FTN1 of graph nodes joined from their encoded rows: the same bytes as :func:`masks_next`
+    of the stacked arrays. ``shape``: (A, H, W); ``n_safe``: the safe actions in all rows."""
+    masks, flags, boards = zip(*rows, strict=True) if rows else ((), (), ())
+    payload = join_masks_next(shape, list(masks), bytes(len(rows)), list(flags), list(boards))
+    count = len(rows)
+    sources = {"graph": count} if count else {}
+    return Reply(payload, NEXT_MASKS_MEDIA_TYPE, sources, n_safe, count * shape[0] - n_safe)
 
 
 def is_safe_batch_json(

@@ -193,7 +193,12 @@ def _prepare_masks(
         boards = runtime.check_boards(request.boards)
         detail, witness = request.detail, request.witness
     else:
-        boards = runtime.check_boards(_decode_boards(body, max_batch))
+        raw = _decode_boards(body, max_batch)
+        if kind == "binary-next":  # a batch of graph states: each node's kept row, joined
+            joined = runtime.masks_next_joined(raw)
+            if joined is not None:
+                return joined
+        boards = runtime.check_boards(raw)
     nodes = runtime.node_ids(boards)
     if detail == "full":  # every state's whole answer: always off the loop
 

@@ -3,8 +3,10 @@
 Every verdict comes from the scenario's :class:`~forethought.oracle.Oracle`, which owns the
 lookups (graph nodes, safe masks, reasons) and the expansions of states outside its graph. The
 runtime adds what serving needs: a lock that serializes expansions (they grow the oracle's
-caches), and a bounded LRU of the single-state replies of graph nodes (the same bytes go out over
-HTTP and zenoh). Its bytes come from :mod:`~forethought.server.encoding`.
+caches), a bounded LRU of the single-state replies of graph nodes (the same bytes go out over
+HTTP and zenoh), and, for a small graph, each node's encoded masks-next row, so that the
+learner's per-step batch of graph states is answered by joining rows. Its bytes come from
+:mod:`~forethought.server.encoding`.
 
 Methods that take graph nodes (``state_reply``, ``action_reply``) never block; the others expand
 the states that are not in the graph, which the query path runs off the adapters' threads.
@@ -20,11 +22,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from forethought.errors import ActionOutOfRangeError, BoardShapeError, CellValueError
+from forethought.graph.dense_rows import board_keys
 from forethought.graph.imagined_graph import ImaginedGraph
 from forethought.oracle import BatchVerdicts, Oracle, StateVerdict
 from forethought.server import encoding
 from forethought.server.cache import LRU
-from forethought.server.encoding import SOURCE_CODE, Reply
+from forethought.server.encoding import SOURCE_CODE, NextRow, Reply
 from forethought_client.wire import GraphSummary, ScenarioSpec
 
 
@@ -69,6 +72,13 @@ class ScenarioRuntime:
         self._actions: LRU[tuple[int, int, bool], Reply] = LRU(answer_cache_size)
         self._expand_lock = threading.Lock()
         self.summary = graph_summary(graph_key, oracle.graph)
+        # Each node's masks-next row, encoded on its first masks-next query: one slot per node,
+        # kept for graphs with dense rows only (a small graph; see masks_next_joined). Threads that
+        # fill the same slot at once write equal rows.
+        self._next_rows: list[NextRow | None] | None = (
+            [None] * oracle.graph.n_nodes if oracle.dense is not None else None
+        )
+        self._safe_counts = oracle.table.safe.sum(axis=1).astype(np.int64)  # (N,)
 
     def warm(self, limit: int) -> int:
         """Encode the safe-actions replies of the first ``limit`` nodes; returns how many."""
@@ -195,6 +205,36 @@ class ScenarioRuntime:
             else encoding.state_reply(self.name, self._expand(b, witness))
             for n, b in zip(nodes.tolist(), boards, strict=True)
         ]
+
+    def masks_next_joined(self, boards: NDArray[np.uint8]) -> Reply | None:
+        """The masks-next reply of decoded, unchecked boards that are all graph nodes, joined
+        from each node's encoded row (the same bytes as :meth:`verdict_arrays` encoded); None when
+        one is not, the shape is not the world's, or the graph keeps no rows (a large graph)."""
+        # A board the graph holds is valid, so a batch of graph states needs no cell check.
+        rows = self._next_rows
+        if rows is None or boards.ndim != 3 or boards.shape[1:] != (self.height, self.width):
+            return None
+        find = self.oracle.find
+        nodes = []
+        for key in board_keys(boards):
+            node = find(key)
+            if node is None:
+                return None
+            nodes.append(node)
+        encoded = [rows[node] or self._next_row(node) for node in nodes]
+        n_safe = int(self._safe_counts[nodes].sum())
+        return encoding.masks_next_joined((self.n_actions, self.height, self.width), encoded, n_safe)
+
+    def _next_row(self, node: int) -> NextRow:
+        dense = self.oracle.dense
+        assert dense is not None and self._next_rows is not None  # only called when rows are kept
+        row = (
+            self.oracle.safe_masks[node].tobytes(),
+            dense.has_next[node].astype(np.uint8).tobytes(),
+            dense.next_boards[node].tobytes(),
+        )
+        self._next_rows[node] = row
+        return row
 
     def verdict_arrays(self, boards: NDArray[np.uint8], nodes: NDArray[np.int64]) -> BatchVerdicts:
         """Masks and next states of checked boards whose node ids are ``nodes`` (blocking, under
