@@ -166,8 +166,12 @@ def test_chunked_predict_matches_one_pass(untrained: LearnedDynamics, one_side_w
     rng = np.random.default_rng(2)
     obs, actions = rng.integers(0, 3, (11, 4, 5)).astype(np.uint8), rng.integers(0, 4, 11)
     whole = untrained.predict(obs, actions)
-    with torch.backends.mkldnn.flags(enabled=not one_side_without_onednn):
+    onednn = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = not one_side_without_onednn  # other kernels, as on another CPU
+    try:
         chunked = LearnedDynamics(untrained.net, chunk_size=3).predict(obs, actions)
+    finally:
+        torch.backends.mkldnn.enabled = onednn
     # argmax outputs: bit-equal whatever the kernels
     for field in ("next_obs", "reward", "terminated"):
         np.testing.assert_array_equal(getattr(chunked, field), getattr(whole, field))
