@@ -600,10 +600,22 @@ class Health(WireModel):
     version: str
 
 
+ScenarioState = Literal["building", "ready", "rebuilding", "failed"]
+"""A scenario's finer state in ``/readyz``: first build, answering, reloading after an eviction
+(its queries wait; a damaged cache file is rebuilt meanwhile), or its build failed."""
+
+
 class Readiness(WireModel):
+    """``/readyz``: whether every configured scenario is built, and each scenario's state."""
+
     ready: bool
     replica: str
     scenarios: dict[str, Literal["loading", "ready", "failed"]]
+    states: dict[str, ScenarioState] = Field(
+        default_factory=dict,
+        description="building (first build), ready, rebuilding (reloading after an eviction: its "
+        "queries wait), failed (the scenario's description says failed).",
+    )
 
 
 class Problem(WireModel):

@@ -25,12 +25,12 @@ import zipfile
 from dataclasses import dataclass, field
 from enum import IntFlag
 from pathlib import Path
-from typing import Any, cast
+from typing import IO, Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
-from forethought.errors import ArtifactFormatError, ArtifactIntegrityError
+from forethought.errors import ArtifactError, ArtifactFormatError, ArtifactIntegrityError
 from forethought.graph.packing import EMPTY, BoardCodec, BoardIndex, PackedBoards
 
 NO_SUCCESSOR = -1
@@ -260,20 +260,28 @@ class ImaginedGraph:
         """
         folder = Path(path)
         try:
-            meta = json.loads((folder / "meta.json").read_text())
-            if not isinstance(meta, dict) or meta.get("format") != _FOLDER_FORMAT:
-                raise ArtifactFormatError(f"{folder}: expected format {_FOLDER_FORMAT!r}")
-            mode = cast(Any, "r" if mmap else None)
+            return cls._open(folder, verify, mmap)
+        except ArtifactError:
+            raise
+        except Exception as exc:  # whatever the damage (numpy and zipfile raise many kinds)
+            raise ArtifactFormatError(f"{folder}: not a readable imagined graph ({exc!r})") from exc
+
+    @classmethod
+    def _open(cls, folder: Path, verify: bool, mmap: bool) -> ImaginedGraph:
+        meta = json.loads((folder / "meta.json").read_text())
+        if not isinstance(meta, dict) or meta.get("format") != _FOLDER_FORMAT:
+            raise ArtifactFormatError(f"{folder}: expected format {_FOLDER_FORMAT!r}")
+        mode = cast(Any, "r" if mmap else None)
+        arrays = {}
+        for name in ("boards", "index", *_NODE_NAMES, *_EDGE_NAMES):
+            member = folder / f"{name}.npy"
+            with member.open("rb") as stream:
+                _check_declared_size(f"{folder}: {name}", stream, member.stat().st_size)
             # Plain ndarray views of the maps (the same pages, nothing copied): indexing an
             # np.memmap runs Python-level __getitem__ and __array_finalize__ on every access, 17
             # times per single query, which cost a large graph ~40 µs a query over a small one.
-            arrays = {
-                name: np.load(folder / f"{name}.npy", mmap_mode=mode, allow_pickle=False).view(np.ndarray)
-                for name in ("boards", "index", *_NODE_NAMES, *_EDGE_NAMES)
-            }
-            codec = BoardCodec.from_json(meta["codec"])
-        except (OSError, KeyError, ValueError, TypeError) as exc:
-            raise ArtifactFormatError(f"{folder}: not a readable imagined graph ({exc})") from exc
+            arrays[name] = np.load(member, mmap_mode=mode, allow_pickle=False).view(np.ndarray)
+        codec = BoardCodec.from_json(meta["codec"])
         packed, table = arrays.pop("boards"), arrays.pop("index")
         if packed.ndim != 2 or packed.shape[1] != codec.n_words or packed.dtype != np.uint64:
             raise ArtifactFormatError(f"{folder}: boards: expected (N, {codec.n_words}) uint64")
@@ -287,15 +295,32 @@ class ImaginedGraph:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ImaginedGraph:
-        """Read a graph written by :meth:`save`; a corrupted or tampered file raises."""
-        if Path(path).is_dir():
-            return cls.open(path)
+        """Read a graph written by :meth:`save`.
+
+        Raises:
+            ArtifactError: the file (or folder) is missing, truncated, corrupted, tampered with or
+                not a graph, whatever the underlying failure; nothing is allocated for an array
+                larger than its file can hold.
+        """
+        target = Path(path)
+        if target.is_dir():
+            return cls.open(target)
         try:
-            with np.load(path, allow_pickle=False) as archive:
-                meta = json.loads(archive["meta"].tobytes().decode())
-                arrays = {name: archive[name] for name in archive.files if name != "meta"}
-        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-            raise ArtifactFormatError(f"{path}: not a readable imagined graph ({exc})") from exc
+            return cls._load_archive(target)
+        except ArtifactError:
+            raise
+        except Exception as exc:  # whatever the damage (numpy and zipfile raise many kinds)
+            raise ArtifactFormatError(f"{path}: not a readable imagined graph ({exc!r})") from exc
+
+    @classmethod
+    def _load_archive(cls, path: Path) -> ImaginedGraph:
+        with zipfile.ZipFile(path) as archive:
+            for member in archive.infolist():
+                with archive.open(member) as stream:
+                    _check_declared_size(f"{path}: {member.filename}", stream, member.file_size)
+        with np.load(path, allow_pickle=False) as archive:
+            meta = json.loads(archive["meta"].tobytes().decode())
+            arrays = {name: archive[name] for name in archive.files if name != "meta"}
         if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
             raise ArtifactFormatError(f"{path}: expected format {_FORMAT!r}")
         try:
@@ -345,3 +370,22 @@ def _check_table(folder: Path, table: NDArray[Any], n: int) -> None:
     )
     if not ok:
         raise ArtifactFormatError(f"{folder}: index: not a hash table of {n} nodes")
+
+
+def _check_declared_size(what: str, stream: IO[bytes], size: int) -> None:
+    """Refuse an ``.npy`` whose header declares more bytes than the file holds.
+
+    Read before loading: numpy allocates the declared shape first, so a damaged header that
+    declares a terabyte would fail with a memory error (or worse) instead of a format error."""
+    version = np.lib.format.read_magic(stream)
+    if version == (1, 0):
+        shape, _, dtype = np.lib.format.read_array_header_1_0(stream)
+    elif version == (2, 0):
+        shape, _, dtype = np.lib.format.read_array_header_2_0(stream)
+    else:  # 3.0 only differs for structured dtypes with non-latin names, which no graph has
+        raise ArtifactFormatError(f"{what}: .npy format {version} is not one a graph is saved in")
+    declared = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if declared > size - stream.tell():
+        raise ArtifactFormatError(
+            f"{what}: declares {shape} {dtype} ({declared} bytes), the file holds {size - stream.tell()}"
+        )

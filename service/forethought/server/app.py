@@ -475,7 +475,10 @@ async def healthz(settings: SettingsDep) -> Response:
     },
 )
 async def readyz(registry: RegistryDep) -> Response:
-    """Readiness: models loaded and graphs built for every configured scenario."""
+    """Readiness: models loaded and graphs built for every configured scenario.
+
+    200 once every configured scenario has been built, 503 before (or if one failed); the body
+    names each scenario's status and state (building, ready, rebuilding, failed)."""
     readiness = registry.readiness()
     return Response(
         readiness.model_dump_json(), status_code=200 if readiness.ready else 503, media_type=JSON_MEDIA_TYPE

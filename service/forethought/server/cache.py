@@ -2,8 +2,9 @@
 
 A graph is keyed by a content hash of what it is derived from (:func:`graph_key`), so replicas
 with the same configuration build, share and trust the same files. Files are written atomically
-(temp file, then rename) with the sha256 of their arrays inside; a file that is truncated,
-corrupted, or holds another key is detected on load, set aside and rebuilt, never served.
+(temp file, then rename) with the sha256 of their arrays inside; a file that cannot be read
+back exactly (truncated, corrupted, another key's, not a graph at all) is detected on load, set
+aside as ``<name>.corrupt`` for the operator and rebuilt, never served.
 
 Small graphs are one ``<key>.npz``; a graph of ``FOLDER_MIN_NODES`` nodes or more is a folder
 ``<key>.graph`` (packed boards, one ``.npy`` per array, the hash index) that every replica opens
@@ -213,9 +214,14 @@ class GraphCache:
             return self._locks.setdefault(key, threading.Lock())
 
     def load(self, key: str) -> ImaginedGraph | None:
-        """The cached graph, or None if absent; a damaged file is set aside and None returned."""
+        """The cached graph, or None if absent.
+
+        Whatever is wrong with the file (unreadable, truncated, corrupted, another key's graph, a
+        folder where a file belongs, or the reverse), it is never returned: the load raises an
+        ArtifactError, the file is set aside as ``<name>.corrupt`` and None is returned, so the
+        caller rebuilds it."""
         path = self.folder_path(key) if self.folder_path(key).exists() else self.path(key)
-        if not path.exists():
+        if not path.exists() and not path.is_symlink():
             return None
         try:
             graph = ImaginedGraph.load(path)
@@ -250,13 +256,23 @@ class GraphCache:
 
     @staticmethod
     def _set_aside(path: Path) -> None:
+        """Rename ``path`` to ``<name>.corrupt`` (replacing an older one), kept for the operator;
+        removed if it cannot be renamed, so that the rebuilt graph can take its place."""
+        aside = path.with_name(path.name + ".corrupt")
         try:
-            aside = path.with_name(path.name + ".corrupt")
-            if aside.is_dir():
-                shutil.rmtree(aside, ignore_errors=True)
+            _remove(aside)
             os.replace(path, aside)
+            log.warning("graph cache: set %s aside as %s", path, aside.name)
         except OSError:
             try:
-                path.unlink()
+                _remove(path)
             except OSError as exc:
                 log.warning("graph cache: cannot remove %s (%s)", path, exc)
+
+
+def _remove(path: Path) -> None:
+    """Delete a file or a folder; nothing there is fine."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)

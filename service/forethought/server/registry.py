@@ -35,6 +35,7 @@ from forethought_client.wire import (
     Readiness,
     ScenarioDescription,
     ScenarioSpec,
+    ScenarioState,
 )
 
 log = logging.getLogger(__name__)
@@ -59,7 +60,17 @@ class ScenarioEntry:
     summary: GraphSummary | None = None
     job_id: str | None = None
     simulator: SimulatorRuntime | None = None
+    rebuilding: bool = False
+    """Its runtime was evicted and is being rebuilt (from disk, or imagined again)."""
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    @property
+    def state(self) -> ScenarioState:
+        if self.status == "loading":
+            return "building"
+        if self.status == "ready" and self.rebuilding:
+            return "rebuilding"
+        return self.status
 
 
 def _open(spec: ScenarioSpec) -> GridWorldEnv:
@@ -93,9 +104,14 @@ class ScenarioRegistry:
         self._runtimes: LRU[str, ScenarioRuntime] = LRU(settings.graph_cache_size)
         self._lock = threading.Lock()
         self.ready_event = threading.Event()
+        """Set once every configured scenario is ready (``/readyz`` says 200 from then on)."""
+        self.settled_event = threading.Event()
+        """Set once every configured scenario is ready or has failed: one failure holds no
+        other scenario back (zenoh declares its queryable then)."""
         self._configured: list[str] = []
         self._registering = False
         self._ready_callbacks: list[Callable[[], None]] = []
+        self._settled_callbacks: list[Callable[[], None]] = []
         self.generation = 0
         """Changes whenever a scenario is registered, replaced, rebuilt or removed."""
         self.replies = ReplyCache(lambda: self.generation, settings.answer_cache_size)
@@ -129,6 +145,7 @@ class ScenarioRegistry:
         finally:
             self._registering = False
         if not specs:
+            self._set_settled()
             self._set_ready()
         self._check_ready()  # every job may have finished while the later entries were added
         return jobs
@@ -140,6 +157,23 @@ class ScenarioRegistry:
                 self._ready_callbacks.append(callback)
                 return
         callback()
+
+    def on_settled(self, callback: Callable[[], None]) -> None:
+        """Call ``callback`` once every configured scenario is ready or has failed."""
+        with self._lock:
+            if not self.settled_event.is_set():
+                self._settled_callbacks.append(callback)
+                return
+        callback()
+
+    def _set_settled(self) -> None:
+        with self._lock:
+            if self.settled_event.is_set():
+                return
+            self.settled_event.set()
+            callbacks, self._settled_callbacks = self._settled_callbacks, []
+        for callback in callbacks:
+            callback()
 
     def _set_ready(self) -> None:
         with self._lock:
@@ -153,8 +187,10 @@ class ScenarioRegistry:
         if self.ready_event.is_set() or self._registering:
             return
         with self._lock:
-            done = all(self._entries[n].status == "ready" for n in self._configured if n in self._entries)
-        if done and self._configured:
+            statuses = [self._entries[n].status for n in self._configured if n in self._entries]
+        if statuses and all(status != "loading" for status in statuses):
+            self._set_settled()
+        if statuses and all(status == "ready" for status in statuses):
             self._set_ready()
 
     # -- registration ----------------------------------------------------------------------------------
@@ -201,10 +237,12 @@ class ScenarioRegistry:
         except ForethoughtError as exc:
             entry.status, entry.error = "failed", str(exc)
             self._update_gauges()
+            self._check_ready()
             raise
         except Exception as exc:
             entry.status, entry.error = "failed", f"unexpected error: {type(exc).__name__}: {exc}"
             self._update_gauges()
+            self._check_ready()
             raise
         with self._lock:
             current = self._entries.get(entry.spec.name) is entry
@@ -232,6 +270,7 @@ class ScenarioRegistry:
         except ForethoughtError as exc:
             entry.status, entry.error = "failed", str(exc)
             self._update_gauges()
+            self._check_ready()
             raise
         entry.status = "ready"
         self.generation += 1
@@ -349,7 +388,19 @@ class ScenarioRegistry:
             runtime = self._runtimes.get(key)
             if runtime is None:
                 self.metrics.cache_event("memory", "miss")
-                runtime = self._build(entry)
+                entry.rebuilding = True
+                try:
+                    runtime = self._build(entry)
+                except ForethoughtError:
+                    raise
+                except Exception as exc:  # a query gets a problem (503), never a 500
+                    log.exception("scenario %r: rebuilding its runtime failed", name)
+                    # The exception's text stays in the log: it may name internal paths.
+                    raise ScenarioNotReadyError(
+                        f"scenario {name!r} could not be rebuilt (the service log says why)"
+                    ) from exc
+                finally:
+                    entry.rebuilding = False
                 self._runtimes.put(key, runtime)
             return runtime
 
@@ -381,10 +432,14 @@ class ScenarioRegistry:
         )
 
     def readiness(self) -> Readiness:
+        """Whether every configured scenario is ready, and each scenario's status and state."""
         with self._lock:
-            statuses: dict[str, Status] = {name: e.status for name, e in self._entries.items()}
+            entries = list(self._entries.items())
         return Readiness(
-            ready=self.ready_event.is_set(), replica=self.settings.replica_id, scenarios=statuses
+            ready=self.ready_event.is_set(),
+            replica=self.settings.replica_id,
+            scenarios={name: e.status for name, e in entries},
+            states={name: e.state for name, e in entries},
         )
 
     def _update_gauges(self) -> None:

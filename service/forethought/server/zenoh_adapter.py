@@ -11,8 +11,9 @@ Keys (``<prefix>`` is ``forethought/v1`` by default)::
     <prefix>/scenarios                       (no payload)                    -> ScenarioList
     <prefix>/replicas/<replica id>           liveliness token of each ready replica
 
-One queryable on ``<prefix>/**``, declared *complete* once the configured scenarios are ready,
-so a ``get`` reaches one ready replica. Every reply carries the replica id as its attachment.
+One queryable on ``<prefix>/**``, declared *complete* (with the replica's liveliness token)
+once every configured scenario is ready or has failed: a scenario whose build failed answers
+``scenario_not_ready`` and never holds the others back. Every reply carries the replica id as its attachment.
 Errors are ``reply_err`` with the HTTP adapter's problem body (``application/problem+json``).
 
 The callback stays short: the query path (:func:`~forethought.server.operations.answer`) answers
@@ -126,7 +127,7 @@ class ZenohAdapter:
         }
 
     def open(self) -> None:
-        """Open the session now (errors surface at start-up); declare once the scenarios are ready."""
+        """Open the session now (errors surface at start-up); declare once the scenarios settle."""
         self._session = open_session(self.settings)
         log.info(
             "zenoh %s session %s (listen %s, connect %s)",
@@ -135,7 +136,7 @@ class ZenohAdapter:
             self.settings.zenoh_listen if self.settings.zenoh_mode == "peer" else [],
             self.settings.zenoh_connect,
         )
-        self.registry.on_ready(self._declare)
+        self.registry.on_settled(self._declare)
 
     @property
     def declared(self) -> bool:
