@@ -12,6 +12,7 @@ from typing import Any
 from forethought.bench.client import add_client_bench_arguments
 from forethought.bench.scale import add_scale_bench_arguments
 from forethought.bench.service_args import add_service_bench_arguments
+from forethought.bench.soak import add_soak_bench_arguments
 from forethought.cli.car_racing import add_bench_arguments as add_car_racing_bench_arguments
 from forethought.cli.car_racing import add_experiment_arguments as add_car_racing_experiment_arguments
 from forethought.cli.scale import add_scale_parser
@@ -196,6 +197,12 @@ def _cmd_bench_car_racing(args: argparse.Namespace) -> int:
     return run_bench_command(args)
 
 
+def _cmd_bench_soak(args: argparse.Namespace) -> int:
+    from forethought.bench.soak import run_soak_bench_command
+
+    return run_soak_bench_command(args)
+
+
 def _cmd_bench_scale(args: argparse.Namespace) -> int:
     from forethought.bench.scale import run_scale_bench_command
 
@@ -211,6 +218,8 @@ BENCH_SUITES: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None] | N
     "car-racing": ("the lookahead shield's decision time, in process and over the service",
                    add_car_racing_bench_arguments, _cmd_bench_car_racing),
     "scale": ("build, judge and query whole Sokoban levels", add_scale_bench_arguments, _cmd_bench_scale),
+    "soak": ("HTTP and zenoh clients for minutes: errors and the service's memory", add_soak_bench_arguments,
+             _cmd_bench_soak),
 }  # fmt: skip
 """Each suite of ``forethought bench``: its help line, its options, and what runs it."""
 
