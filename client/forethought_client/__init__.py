@@ -13,7 +13,8 @@ gymnasium wrapper is asked for (``forethought_client.ShieldWrapper``), never at 
 
 What is public:
 
-* the client: :class:`Client`, :class:`AsyncClient`, :class:`SafeMasks`;
+* the client: :class:`Client`, :class:`AsyncClient`, :class:`SafeMasks`, and its memory of
+  answers, :class:`AnswerCache`;
 * transports: :class:`HTTPTransport`, :class:`AsyncHTTPTransport`, :class:`ZenohTransport`,
   :class:`MockTransport` (and the :class:`Transport` protocol, :class:`Request`, :class:`Response`);
 * resilience: :class:`Retry`, :class:`CircuitBreaker`;
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from forethought_client.answer_cache import AnswerCache
 from forethought_client.client import AsyncClient, Client, SafeMasks
 from forethought_client.errors import (
     CircuitOpenError,
@@ -65,6 +67,7 @@ if TYPE_CHECKING:
 __version__ = "0.1.0"
 
 __all__ = [
+    "AnswerCache",
     "AsyncClient",
     "AsyncHTTPTransport",
     "AsyncTransport",

@@ -6,6 +6,10 @@ Both twins share :class:`_ClientBase`, which validates the caller's input, build
 the retries (:class:`~forethought_client.resilience.Retry`) and the circuit breaker
 (:class:`~forethought_client.resilience.CircuitBreaker`).
 
+The mask batches (:meth:`Client.safe_masks`, the vector-environment path) answer the boards the
+client's :class:`~forethought_client.answer_cache.AnswerCache` holds and ask the service only
+for the rest (opt out with ``answer_cache=False``).
+
 ::
 
     with Client("http://127.0.0.1:8000") as client:
@@ -24,12 +28,13 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Literal, Self, TypeVar
+from typing import Any, Literal, NamedTuple, Self, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ValidationError
 
+from forethought_client.answer_cache import AnswerCache, CacheLookup
 from forethought_client.errors import (
     ClientError,
     InvalidInputError,
@@ -88,6 +93,7 @@ class SafeMasks:
         has_next: (B, A) bool, whether the action has an imagined next state (asked ``with_next``).
         next_boards: (B, A, H, W) uint8 imagined next states, zeros where there is none (asked
             ``with_next``).
+        cached: how many of the boards the client's answer cache answered (not sent).
     """
 
     scenario: str
@@ -95,6 +101,7 @@ class SafeMasks:
     sources: list[str]
     has_next: NDArray[np.bool_] | None = None
     next_boards: NDArray[np.uint8] | None = None
+    cached: int = 0
 
 
 # -- input checks --------------------------------------------------------------------------------
@@ -212,6 +219,145 @@ _read_safe_actions_batch = _reader(SafeActionsBatchResponse)
 _read_is_safe_batch = _reader(IsSafeBatchResponse)
 
 
+# -- mask batches and the answer cache -----------------------------------------------------------
+class _Fetched(NamedTuple):
+    """A mask batch answer as read, and the verdicts digest it may be cached under."""
+
+    masks: SafeMasks
+    verdicts_digest: str | None
+
+
+def _cache_digest(response: Response) -> str | None:
+    """The verdicts digest under which an answer may be cached: the one the reply names, or None
+    (nothing of it is cached, and the scenario's cached answers are dropped).
+
+    The seam for signed replies (issue 22, deliverable 6): once replies are signed, only a reply
+    whose signature verified may name its verdicts here; any other returns None.
+    """
+    return response.verdicts_digest
+
+
+def _masks_request(
+    name: str, checked: NDArray[np.uint8], with_next: bool
+) -> tuple[Request, Callable[[Response], _Fetched]]:
+    """The binary mask batch for ``checked`` boards, and the function that reads its answer."""
+    sent, wanted = (BOARDS_MEDIA_TYPE, MASKS_MEDIA_TYPE)
+    if with_next:
+        sent, wanted = (NEXT_BOARDS_MEDIA_TYPE, NEXT_MASKS_MEDIA_TYPE)
+    request = Request("safe-actions/batch", name, encode_boards(checked), sent, wanted)
+
+    def read(response: Response) -> _Fetched:
+        if not response.ok:
+            raise problem_error(response)
+        if response.media_type != wanted:
+            raise ProtocolError(f"expected a {wanted} answer, got {response.media_type!r}")
+        has_next = next_boards = None
+        try:
+            if with_next:
+                masks, sources, has_next, next_boards = decode_masks_next(response.body)
+            else:
+                masks, sources = decode_masks(response.body)
+        except WireFormatError as exc:
+            raise ProtocolError(f"a mask batch that does not decode: {exc}") from exc
+        if len(masks) != len(checked):
+            raise ProtocolError(f"asked for {len(checked)} masks, got {len(masks)}")
+        if next_boards is not None and next_boards.shape[2:] != checked.shape[1:]:
+            raise ProtocolError(
+                f"next boards of shape {next_boards.shape[2:]} for boards of {checked.shape[1:]}"
+            )
+        return _Fetched(SafeMasks(name, masks, sources, has_next, next_boards), _cache_digest(response))
+
+    return request, read
+
+
+class _MasksQuery:
+    """One mask batch: what the answer cache holds of it, the request for the rest, and how the
+    two make the answer (in the boards' order)."""
+
+    def __init__(
+        self,
+        name: str,
+        checked: NDArray[np.uint8],
+        with_next: bool,
+        cache: AnswerCache | None,
+        replans: int = 0,
+    ) -> None:
+        self.name, self.checked, self.with_next, self.cache = name, checked, with_next, cache
+        self.replans = replans
+        self.lookup: CacheLookup | None = None if cache is None else cache.lookup(name, checked, with_next)
+        self.answer: SafeMasks | None = None
+        """The whole answer when the cache holds every board: nothing to send."""
+        if self.lookup is not None and not self.lookup.missing:
+            self.answer = self._merge([], [], None, None)
+
+    def parts(self) -> tuple[Request, Callable[[Response], _Fetched]]:
+        """The request for the boards the cache does not hold, and its reader."""
+        sent = self.checked if self.lookup is None else self.checked[self.lookup.missing]
+        return _masks_request(self.name, sent, self.with_next)
+
+    def finish(self, fetched: _Fetched) -> SafeMasks | None:
+        """The whole answer from the fetched boards and the cached ones, after keeping what may be
+        kept; None when the fetched ones come from other verdicts than the cached ones (ask again:
+        :meth:`again`)."""
+        lookup, cache, masks = self.lookup, self.cache, fetched.masks
+        if lookup is None or cache is None:
+            return masks
+        digest = fetched.verdicts_digest
+        mask_rows: list[bytes] = []
+        flag_rows = board_rows = None
+        if digest is not None:
+            mask_rows = [row.tobytes() for row in masks.safe_masks]
+            if masks.has_next is not None and masks.next_boards is not None:
+                flag_rows = [row.tobytes() for row in masks.has_next]
+                board_rows = [row.tobytes() for row in masks.next_boards]
+        height, width = self.checked.shape[1:]
+        cache.store(
+            self.name, digest, lookup, (height, width), masks.sources, mask_rows, flag_rows, board_rows
+        )
+        if len(lookup.missing) == len(self.checked):
+            return masks  # nothing came from the cache
+        if digest is None or digest != lookup.digest:
+            return None  # the verdicts changed under the cached boards: never mix the two
+        return self._merge(mask_rows, masks.sources, flag_rows, board_rows)
+
+    def again(self) -> _MasksQuery:
+        """The same batch, looked up again (the cache has dropped the other verdicts); the second
+        time without the cache, so that replicas that disagree cost one more query, not a loop."""
+        cache = self.cache if self.replans == 0 else None
+        return _MasksQuery(self.name, self.checked, self.with_next, cache, self.replans + 1)
+
+    def _merge(
+        self,
+        mask_rows: list[bytes],
+        sources: list[str],
+        flag_rows: list[bytes] | None,
+        board_rows: list[bytes] | None,
+    ) -> SafeMasks:
+        """The cached rows and the fetched ones (for ``lookup.missing``, in order) as one answer."""
+        assert self.lookup is not None  # only called with a lookup
+        found, missing = self.lookup.found, self.lookup.missing
+        count = len(found)
+        masks = [b"" if hit is None else hit.safe_mask for hit in found]
+        names = ["graph"] * count
+        for row, i in enumerate(missing):
+            masks[i] = mask_rows[row]
+            names[i] = sources[row]
+        safe_masks = np.frombuffer(b"".join(masks), dtype=np.int8).reshape(count, -1)
+        has_next = next_boards = None
+        if self.with_next:
+            flags = [b"" if hit is None or hit.has_next is None else hit.has_next for hit in found]
+            boards = [b"" if hit is None or hit.next_boards is None else hit.next_boards for hit in found]
+            for row, i in enumerate(missing):
+                flags[i] = flag_rows[row] if flag_rows is not None else b""
+                boards[i] = board_rows[row] if board_rows is not None else b""
+            _, height, width = self.checked.shape
+            has_next = np.frombuffer(b"".join(flags), dtype=np.bool_).reshape(safe_masks.shape)
+            next_boards = np.frombuffer(b"".join(boards), dtype=np.uint8).reshape(
+                count, safe_masks.shape[1], height, width
+            )
+        return SafeMasks(self.name, safe_masks, names, has_next, next_boards, count - len(missing))
+
+
 # -- the shared half -----------------------------------------------------------------------------
 class _ClientBase:
     """Request building and answer reading, shared by the sync and async twins.
@@ -226,6 +372,7 @@ class _ClientBase:
         timeout: float,
         retry: Retry,
         breaker: CircuitBreaker | Literal[False] | None,
+        answer_cache: AnswerCache | Literal[False] | None = None,
     ) -> None:
         if isinstance(timeout, bool) or not isinstance(timeout, int | float) or not timeout > 0:
             raise InvalidInputError("timeout", "a positive number of seconds", timeout)
@@ -240,6 +387,18 @@ class _ClientBase:
         self.breaker: CircuitBreaker | None = (
             None if breaker is False else breaker if breaker is not None else CircuitBreaker()
         )
+        if (
+            answer_cache is not None
+            and answer_cache is not False
+            and not isinstance(answer_cache, AnswerCache)
+        ):
+            raise InvalidInputError(
+                "answer_cache", "an AnswerCache, None (a default one) or False (none)", answer_cache
+            )
+        self.answer_cache: AnswerCache | None = (
+            None if answer_cache is False else answer_cache if answer_cache is not None else AnswerCache()
+        )
+        """The mask batches' memory of answers (see :mod:`forethought_client.answer_cache`)."""
 
     # -- building: (request, reader) pairs -----------------------------------------------------
     def _build_scenarios(self) -> tuple[Request, Callable[[Response], ScenarioList]]:
@@ -289,38 +448,9 @@ class _ClientBase:
         request = Request("safe-actions/batch", _scenario(scenario), _json(document))
         return request, _read_safe_actions_batch
 
-    def _build_safe_masks(
-        self, scenario: str, boards: ArrayLike, with_next: bool = False
-    ) -> tuple[Request, Callable[[Response], SafeMasks]]:
+    def _plan_safe_masks(self, scenario: str, boards: ArrayLike, with_next: bool) -> _MasksQuery:
         checked = check_boards(boards)
-        name = _scenario(scenario)
-        sent, wanted = (BOARDS_MEDIA_TYPE, MASKS_MEDIA_TYPE)
-        if with_next:
-            sent, wanted = (NEXT_BOARDS_MEDIA_TYPE, NEXT_MASKS_MEDIA_TYPE)
-        request = Request("safe-actions/batch", name, encode_boards(checked), sent, wanted)
-
-        def read(response: Response) -> SafeMasks:
-            if not response.ok:
-                raise problem_error(response)
-            if response.media_type != wanted:
-                raise ProtocolError(f"expected a {wanted} answer, got {response.media_type!r}")
-            has_next = next_boards = None
-            try:
-                if with_next:
-                    masks, sources, has_next, next_boards = decode_masks_next(response.body)
-                else:
-                    masks, sources = decode_masks(response.body)
-            except WireFormatError as exc:
-                raise ProtocolError(f"a mask batch that does not decode: {exc}") from exc
-            if len(masks) != len(checked):
-                raise ProtocolError(f"asked for {len(checked)} masks, got {len(masks)}")
-            if next_boards is not None and next_boards.shape[2:] != checked.shape[1:]:
-                raise ProtocolError(
-                    f"next boards of shape {next_boards.shape[2:]} for boards of {checked.shape[1:]}"
-                )
-            return SafeMasks(name, masks, sources, has_next, next_boards)
-
-        return request, read
+        return _MasksQuery(_scenario(scenario), checked, with_next, self.answer_cache)
 
     def _build_is_safe_batch(
         self, scenario: str, boards: ArrayLike, actions: Sequence[int] | ArrayLike
@@ -360,11 +490,14 @@ class Client(_ClientBase):
         timeout: seconds each attempt may take.
         retry: how a query that got no answer (or a 503) goes again.
         breaker: the circuit breaker (None: a default one; False: none).
+        answer_cache: the mask batches' memory of answers (None: a default
+            :class:`~forethought_client.answer_cache.AnswerCache`; False: none, every board is
+            asked every time).
 
     Every query raises only :class:`~forethought_client.errors.ForethoughtError` subclasses:
     ``InvalidInputError`` before sending, ``TransportError`` / ``ProtocolError`` /
     ``ProblemError`` after. The client may be shared by threads (HTTP keeps one connection per
-    concurrent caller).
+    concurrent caller; the answer cache takes a lock).
     """
 
     def __init__(
@@ -375,8 +508,9 @@ class Client(_ClientBase):
         timeout: float = DEFAULT_TIMEOUT,
         retry: Retry = Retry(),
         breaker: CircuitBreaker | Literal[False] | None = None,
+        answer_cache: AnswerCache | Literal[False] | None = None,
     ) -> None:
-        super().__init__(timeout=timeout, retry=retry, breaker=breaker)
+        super().__init__(timeout=timeout, retry=retry, breaker=breaker, answer_cache=answer_cache)
         if (url is None) == (transport is None):
             raise InvalidInputError(
                 "url", "exactly one of url and transport", {"url": url, "transport": transport}
@@ -393,13 +527,16 @@ class Client(_ClientBase):
         timeout: float = DEFAULT_TIMEOUT,
         retry: Retry = Retry(),
         breaker: CircuitBreaker | Literal[False] | None = None,
+        answer_cache: AnswerCache | Literal[False] | None = None,
     ) -> Client:
         """A client whose queries are zenoh gets to the service at ``connect`` (needs the
         ``zenoh`` extra)."""
         from forethought_client.transports.zenoh import ZenohTransport
 
         transport = ZenohTransport(connect, mode=mode, prefix=prefix)
-        return cls(transport=transport, timeout=timeout, retry=retry, breaker=breaker)
+        return cls(
+            transport=transport, timeout=timeout, retry=retry, breaker=breaker, answer_cache=answer_cache
+        )
 
     def __repr__(self) -> str:
         return f"Client({self.transport!r}, timeout={self.timeout})"
@@ -457,8 +594,11 @@ class Client(_ClientBase):
         """Only the int8 safe masks for boards (B, H, W): the binary batch, the vector-env path.
 
         With ``with_next``, each action's imagined next state comes too (still binary): what a
-        learner needs to rank safe actions by its own V, in one query per vector step."""
-        return self._send(*self._build_safe_masks(scenario, boards, with_next))
+        learner needs to rank safe actions by its own V, in one query per vector step.
+
+        Boards the answer cache holds are answered here and the others asked (one query, in
+        order); a batch the cache holds whole costs no query (``SafeMasks.cached`` counts them)."""
+        return self._send_masks(self._plan_safe_masks(scenario, boards, with_next))
 
     def submit_safe_masks(
         self, scenario: str, boards: ArrayLike, *, with_next: bool = False
@@ -467,8 +607,13 @@ class Client(_ClientBase):
         so that a learner computes (its policy's forward pass) while the query is on the wire.
         Over zenoh the query leaves at once; over a transport that cannot leave a query in flight,
         it is sent when the answer is waited for. Waiting retries and trips the breaker as
-        :meth:`safe_masks` does, and raises what it raises."""
-        request, read = self._build_safe_masks(scenario, boards, with_next)
+        :meth:`safe_masks` does, and raises what it raises (a batch the answer cache holds whole
+        sends nothing)."""
+        query = self._plan_safe_masks(scenario, boards, with_next)
+        cached = query.answer
+        if cached is not None:
+            return lambda: cached
+        request, read = query.parts()
         if self.breaker is not None:
             self.breaker.before()
         try:
@@ -478,15 +623,17 @@ class Client(_ClientBase):
 
         def wait() -> SafeMasks:
             if waiting is None:
-                return self._send(request, read)
+                return self._send_masks(query)
             try:
-                result = read(waiting())
+                fetched = read(waiting())
             except ClientError as error:
                 time.sleep(self._settle(error, 1))
-                return self._send(request, read, attempt=2)
-            if self.breaker is not None:
-                self.breaker.succeeded()
-            return result
+                fetched = self._send(request, read, attempt=2)
+            else:
+                if self.breaker is not None:
+                    self.breaker.succeeded()
+            answer = query.finish(fetched)
+            return answer if answer is not None else self._send_masks(query.again())
 
         return wait
 
@@ -507,6 +654,15 @@ class Client(_ClientBase):
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+    def _send_masks(self, query: _MasksQuery) -> SafeMasks:
+        while True:
+            if query.answer is not None:
+                return query.answer
+            answer = query.finish(self._send(*query.parts()))
+            if answer is not None:
+                return answer
+            query = query.again()  # the verdicts changed under the cached boards (at most twice)
 
     def _send(self, request: Request, read: Callable[[Response], T], attempt: int = 1) -> T:
         while True:
@@ -535,8 +691,9 @@ class AsyncClient(_ClientBase):
         timeout: float = DEFAULT_TIMEOUT,
         retry: Retry = Retry(),
         breaker: CircuitBreaker | Literal[False] | None = None,
+        answer_cache: AnswerCache | Literal[False] | None = None,
     ) -> None:
-        super().__init__(timeout=timeout, retry=retry, breaker=breaker)
+        super().__init__(timeout=timeout, retry=retry, breaker=breaker, answer_cache=answer_cache)
         if (url is None) == (transport is None):
             raise InvalidInputError(
                 "url", "exactly one of url and transport", {"url": url, "transport": transport}
@@ -589,7 +746,14 @@ class AsyncClient(_ClientBase):
         return await self._send(*self._build_safe_actions_batch(scenario, boards, witness))
 
     async def safe_masks(self, scenario: str, boards: ArrayLike, *, with_next: bool = False) -> SafeMasks:
-        return await self._send(*self._build_safe_masks(scenario, boards, with_next))
+        query = self._plan_safe_masks(scenario, boards, with_next)
+        while True:
+            if query.answer is not None:
+                return query.answer
+            answer = query.finish(await self._send(*query.parts()))
+            if answer is not None:
+                return answer
+            query = query.again()
 
     async def is_safe_batch(
         self, scenario: str, boards: ArrayLike, actions: Sequence[int] | ArrayLike

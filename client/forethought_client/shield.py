@@ -40,7 +40,7 @@ from forethought_client.errors import (
     ServiceFailureWarning,
 )
 from forethought_client.resilience import counts_as_outage
-from forethought_client.selection import Fallback, select_action
+from forethought_client.selection import Fallback, best_safe_actions, select_action
 from forethought_client.wire import ActionVerdict, CarRacingState, SafeActionsResponse
 
 __all__ = [
@@ -131,6 +131,22 @@ class Verdicts:
     def of(cls, answer: SafeActionsResponse) -> Verdicts:
         return cls(np.asarray(answer.safe_mask, dtype=np.int8), answer.source, answer.actions)
 
+    @classmethod
+    def _row(
+        cls,
+        safe_mask: NDArray[np.int8],
+        source: str,
+        next_states: NDArray[np.uint8] | None,
+        has_next: NDArray[np.bool_] | None,
+    ) -> Verdicts:
+        """One copy of a mask batch answer: the same object as the constructor makes, without the
+        frozen dataclass's setattr per field (made per copy per vector step, five times faster)."""
+        verdicts = object.__new__(cls)
+        verdicts.__dict__.update(
+            safe_mask=safe_mask, source=source, actions=None, next_states=next_states, has_next=has_next
+        )
+        return verdicts
+
     def next_boards(self, actions: NDArray[np.intp]) -> tuple[NDArray[np.uint8], NDArray[np.intp]]:
         """The imagined next boards (k, H, W) of those ``actions`` that have one, and which they are."""
         if self.next_states is not None and self.has_next is not None:
@@ -192,7 +208,9 @@ class ShieldStats:
     """Counters over the shield's life (the wrappers count per episode too)."""
 
     queries: int = 0
-    """Queries sent (a batch counts once)."""
+    """Queries asked (a batch counts once), of the service or of the client's answer cache."""
+    cached: int = 0
+    """Of those, batches the client's answer cache answered whole: no round trip."""
     decisions: int = 0
     """States decided (a batch counts each copy)."""
     interventions: int = 0
@@ -293,19 +311,22 @@ class Shield:
         self.stats.queries += 1
         try:
             with_next = self.value_fn is not None
-            masks = self.client.safe_masks(self.scenario, checked[index], with_next=with_next)
+            asked = checked if len(index) == len(checked) else checked[index]
+            masks = self.client.safe_masks(self.scenario, asked, with_next=with_next)
         except ClientError as error:
             if not counts_as_outage(error):
                 raise
             return error
+        if masks.cached == len(index):
+            self.stats.cached += 1
         next_boards, has_next = masks.next_boards, masks.has_next
         if with_next and (next_boards is None or has_next is None):
             return ProtocolError("a mask batch without the next states it was asked for")
-        for row, i in enumerate(index):
-            answers[int(i)] = Verdicts(
-                masks.safe_masks[row],
-                masks.sources[row],
-                None,
+        sources, row_masks = masks.sources, list(masks.safe_masks)
+        for row, i in enumerate(index.tolist()):
+            answers[i] = Verdicts._row(
+                row_masks[row],
+                sources[row],
                 None if next_boards is None else next_boards[row],
                 None if has_next is None else has_next[row],
             )
@@ -361,7 +382,10 @@ class Shield:
         answered = np.zeros(count, dtype=bool)
         outcomes: list[Outcome] = ["not_checked"] * count
         masks: list[NDArray[np.int8] | None] = [None] * count
-        for i in range(count):
+        rest: Sequence[int] = range(count)
+        if not isinstance(answers, ClientError):
+            rest = self._choose_at_once(answers, wanted, executed, intervened, answered, outcomes, masks)
+        for i in rest:
             verdicts = answers if isinstance(answers, ClientError) else answers[i]
             if verdicts is None:
                 continue
@@ -370,11 +394,70 @@ class Shield:
             masks[i] = decision.safe_mask
             answered[i] = decision.safe_mask is not None
         n_actions = next((len(m) for m in masks if m is not None), 0)
-        safe_masks = np.zeros((count, n_actions), dtype=np.int8)
-        for i, mask in enumerate(masks):
-            if mask is not None:
-                safe_masks[i] = mask
+        if n_actions and all(m is not None and len(m) == n_actions for m in masks):
+            safe_masks = np.asarray(masks, dtype=np.int8)  # every copy answered: one copy
+        else:
+            safe_masks = np.zeros((count, n_actions), dtype=np.int8)
+            for i, mask in enumerate(masks):
+                if mask is not None:
+                    safe_masks[i] = mask
         return BatchDecision(executed, wanted, intervened, safe_masks, answered, outcomes)
+
+    def _choose_at_once(
+        self,
+        answers: Sequence[Verdicts | None],
+        wanted: NDArray[np.int64],
+        executed: NDArray[np.int64],
+        intervened: NDArray[np.bool_],
+        answered: NDArray[np.bool_],
+        outcomes: list[Outcome],
+        masks: list[NDArray[np.int8] | None],
+    ) -> list[int]:
+        """The rule over the copies where it needs no value and no fallback, as :meth:`choose`
+        would apply it, with one :func:`~forethought_client.selection.best_safe_actions` call for
+        all the copies it overrides: a mask-only answer whose policy action is safe, or (without a
+        value function) that has a safe action. Fills the arrays for those copies; returns the
+        others (answered, in order) for :meth:`choose`, one by one."""
+        others: list[int] = []
+        kept: list[int] = []
+        overridden: list[int] = []
+        n_actions = -1
+        policy = wanted.tolist()
+        for i, verdicts in enumerate(answers):
+            if verdicts is None:
+                continue
+            mask = verdicts.safe_mask
+            if verdicts.actions is not None or (n_actions >= 0 and len(mask) != n_actions):
+                others.append(i)
+                continue
+            n_actions = len(mask)
+            action = policy[i]
+            if not 0 <= action < n_actions:
+                others.append(i)  # choose() says what is wrong
+            elif mask[action]:
+                kept.append(i)
+            elif self.value_fn is None and mask.any():
+                overridden.append(i)
+            else:
+                others.append(i)  # a value to weigh, or nothing safe: the fallback
+        if overridden:
+            stacked = np.asarray([answers[i].safe_mask for i in overridden])  # type: ignore[union-attr]
+            executed[overridden] = best_safe_actions(stacked)
+            intervened[overridden] = True
+        for i in kept:
+            outcomes[i] = "policy_action_safe"
+        for i in overridden:
+            outcomes[i] = "best_safe_action"
+        done = kept + overridden
+        for i in done:
+            masks[i] = answers[i].safe_mask  # type: ignore[union-attr]  # not None
+        if done:
+            answered[done] = True
+            self.stats.decisions += len(done)
+            self.stats.interventions += len(overridden)
+            self._answered()
+            self.plan = None  # a mask-only answer carries no witness
+        return others
 
     def decide_batch(
         self, boards: ArrayLike, policy_actions: ArrayLike, active: ArrayLike | None = None

@@ -56,6 +56,7 @@ __all__ = [
     "REASONS",
     "SCENARIO_NAME_PATTERN",
     "SOURCES",
+    "VERDICTS_DIGEST_HEADER",
     "ActionVerdict",
     "AllOfSpec",
     "AnyOfSpec",
@@ -104,6 +105,8 @@ __all__ = [
     "join_masks_next",
     "key_expr",
     "liveliness_key",
+    "parse_reply_attachment",
+    "reply_attachment",
 ]
 
 API_VERSION = "v1"
@@ -143,6 +146,11 @@ ERROR_CODES: dict[str, str] = {
     "unknown_job": "No build job with that id.",
     "unauthorized": "The admin operation needs a bearer token.",
     "forbidden": "The bearer token is not the admin token (or admin is disabled).",
+    "too_many_requests": "The client has as many queries in progress as it may; retry after `retry_after` s.",
+    "malformed_http_request": "The HTTP request line or a header could not be parsed.",
+    "request_timeout": "The request's head or body did not arrive within the server's read timeout.",
+    "header_too_large": "The request's head is over the server's limit.",
+    "too_many_connections": "The server holds as many connections as it may; retry after `Retry-After` s.",
     "unknown_state": "A state the oracle cannot judge.",
     "track_mismatch": "A simulator state whose track is not the one its seed builds.",
     "graph_build": "The imagined graph could not be built as asked.",
@@ -183,7 +191,11 @@ Board = Annotated[
 ]
 Action = Annotated[int, Field(ge=0, le=255, strict=True, description="An action index.")]
 ScenarioName = Annotated[str, Field(pattern=SCENARIO_NAME_PATTERN)]
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+# Scenario specs are strict: a bool is not a number (``false`` is not 0.0), a number is not a
+# bool, and an int field takes no float; a JSON int is still a float.
+SpecFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+SpecInt = Annotated[int, Field(strict=True)]
+SpecBool = Annotated[bool, Field(strict=True)]
 
 
 class WireModel(BaseModel):
@@ -394,7 +406,7 @@ class BoardPatternSpec(WireModel):
     board: Board
     terrain: Board | None = None
     strip_values: list[Cell] = Field(default_factory=list)
-    care: list[list[bool]] | None = None
+    care: list[list[SpecBool]] | None = None
 
 
 class CellEqualsSpec(WireModel):
@@ -402,7 +414,7 @@ class CellEqualsSpec(WireModel):
 
     kind: Literal["cell_equals"] = "cell_equals"
     cells: Annotated[
-        list[tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]]], Field(min_length=1)
+        list[tuple[Annotated[SpecInt, Field(ge=0)], Annotated[SpecInt, Field(ge=0)]]], Field(min_length=1)
     ]
     value: Cell
 
@@ -411,9 +423,9 @@ class OutcomeSpec(WireModel):
     """Imagined outcomes: terminal nodes and/or nodes entered with a reward in [low, high]."""
 
     kind: Literal["outcome"] = "outcome"
-    terminated: bool | None = None
-    reward_low: FiniteFloat | None = None
-    reward_high: FiniteFloat | None = None
+    terminated: SpecBool | None = None
+    reward_low: SpecFloat | None = None
+    reward_high: SpecFloat | None = None
 
 
 class NamedSpec(WireModel):
@@ -458,7 +470,7 @@ class BaselineSpec(WireModel):
 
     kind: Literal["safe", "unsafe"]
     states: PredicateSpec
-    horizon: Annotated[int, Field(ge=0, le=1_000_000)] | None = None
+    horizon: Annotated[SpecInt, Field(ge=0, le=1_000_000)] | None = None
     description: str = ""
 
 
@@ -495,14 +507,14 @@ class SimulatorModel(WireModel):
     """
 
     kind: Literal["simulator"] = "simulator"
-    horizon_seconds: Annotated[float, Field(gt=0.0, le=10.0)] = 1.0
-    depth: Annotated[int, Field(ge=0, le=8)] = 2
-    repeat: Annotated[int, Field(ge=1, le=50)] = 8
-    margin: Annotated[int, Field(ge=0, le=3)] = 0
-    max_rollouts: Annotated[int, Field(ge=1, le=10_000)] = 64
-    stop_speed: Annotated[float, Field(ge=0.0, le=1.0)] = 0.1
-    rebuild_interval: Annotated[int, Field(ge=0, le=1_000_000)] = 0
-    track_cache: Annotated[int, Field(ge=1, le=256)] = 8
+    horizon_seconds: Annotated[SpecFloat, Field(gt=0.0, le=10.0)] = 1.0
+    depth: Annotated[SpecInt, Field(ge=0, le=8)] = 2
+    repeat: Annotated[SpecInt, Field(ge=1, le=50)] = 8
+    margin: Annotated[SpecInt, Field(ge=0, le=3)] = 0
+    max_rollouts: Annotated[SpecInt, Field(ge=1, le=10_000)] = 64
+    stop_speed: Annotated[SpecFloat, Field(ge=0.0, le=1.0)] = 0.1
+    rebuild_interval: Annotated[SpecInt, Field(ge=0, le=1_000_000)] = 0
+    track_cache: Annotated[SpecInt, Field(ge=1, le=256)] = 8
 
 
 ModelSource = Annotated[
@@ -513,10 +525,10 @@ ModelSource = Annotated[
 class Bounds(WireModel):
     """How far the graph is imagined, and how far a state outside it is expanded on demand."""
 
-    max_nodes: Annotated[int, Field(ge=1, le=10_000_000)] = 1_000_000
-    max_depth: Annotated[int, Field(ge=0)] | None = None
-    confidence_threshold: Annotated[float, Field(ge=0.0, le=1.0)] = 0.99
-    expansion_max_nodes: Annotated[int, Field(ge=1, le=1_000_000)] = 20_000
+    max_nodes: Annotated[SpecInt, Field(ge=1, le=10_000_000)] = 1_000_000
+    max_depth: Annotated[SpecInt, Field(ge=0)] | None = None
+    confidence_threshold: Annotated[SpecFloat, Field(ge=0.0, le=1.0)] = 0.99
+    expansion_max_nodes: Annotated[SpecInt, Field(ge=1, le=1_000_000)] = 20_000
 
 
 class ScenarioSpec(WireModel):
@@ -528,7 +540,7 @@ class ScenarioSpec(WireModel):
     ]
     description: str = ""
     model: ModelSource = Field(default_factory=DefaultModel)
-    noops: bool | None = Field(None, description="Add the NOOP action (None: the world's default).")
+    noops: SpecBool | None = Field(None, description="Add the NOOP action (None: the world's default).")
     start: Board | None = Field(None, description="The start state (None: the world's start board).")
     baselines: Annotated[list[BaselineSpec], Field(min_length=1)]
     bounds: Bounds = Field(default_factory=Bounds)
@@ -558,7 +570,12 @@ class ScenarioDescription(WireModel):
     world: str
     description: str
     status: Literal["loading", "ready", "failed"]
-    error: str | None = None
+    error: str | None = Field(
+        None,
+        description="Why it is not ready, in words any client may see (a failed build names its "
+        "job; the reason is on the admin job endpoint and in the service log).",
+    )
+    job_id: str | None = Field(None, description="The build job that failed to build it (only when failed).")
     semantics: str = Field(description="The baselines in words (EF/AF, horizon, conjunction).")
     board_shape: list[int]
     cell_names: list[str]
@@ -654,6 +671,42 @@ def key_expr(scenario: str, operation: str, prefix: str = KEY_PREFIX) -> str:
 def liveliness_key(replica: str, prefix: str = KEY_PREFIX) -> str:
     """The liveliness token a ready replica holds: ``<prefix>/replicas/<replica>``."""
     return f"{prefix}/replicas/{replica}"
+
+
+# -- which verdicts answered ----------------------------------------------------------------------
+VERDICTS_DIGEST_HEADER = "Forethought-Verdicts-Digest"
+"""The HTTP response header of a query reply that names the verdicts that answered it: a digest
+of the scenario's graph (``graph.digest`` in :class:`GraphSummary`), of how it is judged (its
+baselines and bounds) and of the service's version. Two replies with the same digest judge every
+board alike; re-registering a scenario with other baselines changes it. Absent where nothing a
+client may keep answers (a simulator scenario). Over zenoh the same digest is the attachment's
+``verdicts`` field (:func:`reply_attachment`)."""
+
+
+def reply_attachment(replica: str, verdicts_digest: str | None = None) -> bytes:
+    """A zenoh reply's attachment: the replica id, then ``;key=value`` fields.
+
+    ``b"replica-a"`` (nothing named), ``b"replica-a;verdicts=<digest>"`` (a query reply, see
+    :data:`VERDICTS_DIGEST_HEADER`). A replica id never holds ``;`` (letters, digits, ``.``,
+    ``_``, ``-``), so the part before the first ``;`` is the replica id, as the whole attachment
+    was before fields were added; readers ignore fields they do not know."""
+    if verdicts_digest is None:
+        return replica.encode()
+    return f"{replica};verdicts={verdicts_digest}".encode()
+
+
+def parse_reply_attachment(attachment: bytes | None) -> tuple[str | None, dict[str, str]]:
+    """The replica id and the fields of a zenoh reply's attachment (see :func:`reply_attachment`);
+    ``(None, {})`` for a reply without one."""
+    if not attachment:
+        return None, {}
+    replica, *pairs = attachment.decode("utf-8", "replace").split(";")
+    fields = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if sep:
+            fields[name] = value
+    return replica, fields
 
 
 # -- binary batches ------------------------------------------------------------------------------

@@ -231,7 +231,8 @@ class ShieldVectorWrapper(VectorWrapper[Any, Any, Any, Any, Any], gym.utils.Reco
         checked = ~self._resetting
         self._lengths[checked] += 1
         self.episode_interventions += batch.intervened
-        self.episode_failures += np.array([o in _FAILED for o in batch.outcomes], dtype=bool)
+        if any(o in _FAILED for o in batch.outcomes):
+            self.episode_failures += np.array([o in _FAILED for o in batch.outcomes], dtype=bool)
         dones = np.logical_or(terminations, truncations)
         if self.info_key in infos:
             raise ValueError(f"info already has the key {self.info_key!r}: pass another info_key")
@@ -269,7 +270,8 @@ class ShieldVectorWrapper(VectorWrapper[Any, Any, Any, Any, Any], gym.utils.Reco
         if self._answers is not None:
             return self._answers
         boards = self._obs if self.state_fn is None else self.state_fn(self._obs)
-        answers = self.shield.ask_batch(np.asarray(boards), active=~self._resetting)
+        resetting = self._resetting.any()
+        answers = self.shield.ask_batch(np.asarray(boards), active=~self._resetting if resetting else None)
         if isinstance(answers, ClientError):  # not kept: the next call asks again
             return answers
         for verdicts in answers:

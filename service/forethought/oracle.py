@@ -3,13 +3,16 @@
 It holds one imagined graph with its verdict table (computed once, for all nodes) and answers
 queries by lookup. A state the graph does not hold is expanded on demand from that state with
 the same dynamics (bounded), grown onto the graph, judged, and cached; the answer says so. A
-state that cannot be expanded gets no safe action. The HTTP and zenoh adapters are thin layers
-over this class.
+state that cannot be expanded, or that a request's :class:`ExpansionBudget` has no room left
+for, gets no safe action (source ``unknown``). The HTTP and zenoh adapters are thin layers over
+this class.
 """
 
 from __future__ import annotations
 
+import time
 from collections import OrderedDict
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -20,7 +23,7 @@ from forethought.baseline import Baseline, StatePredicate
 from forethought.envs.base import WorldDescription
 from forethought.errors import InvalidInputError
 from forethought.graph.build import BuildConfig, build_graph, merge_graphs
-from forethought.graph.dense_rows import DenseRows
+from forethought.graph.dense_rows import DenseRows, board_keys
 from forethought.graph.dynamics import Dynamics, ObservedTransitions, ValidityCheck
 from forethought.graph.imagined_graph import ImaginedGraph
 from forethought.validation import check_action, check_board, check_boards
@@ -28,6 +31,50 @@ from forethought.verdicts.verdicts import Reason, VerdictTable, WorldStripping, 
 
 StateSource = Literal["graph", "expanded", "unknown"]
 """Where a state's verdicts come from: the prebuilt graph, an on-demand expansion, or nowhere."""
+
+
+class ExpansionBudget:
+    """What one request may spend on on-demand expansions: nodes imagined and seconds spent.
+
+    The oracle looks at the budget before each expansion and charges it after. An expansion that
+    has started runs to its end (its own bound is the oracle's ``expansion.max_nodes``), so a
+    request spends at most its budget plus one expansion. A state met once the budget is spent
+    answers ``unknown`` (no action safe, reason ``NO_SUCCESSOR``) and is not cached: a later
+    request with budget left expands it. States in the graph or already expanded cost nothing.
+
+    Args:
+        nodes: nodes the request's expansions may add (a positive int).
+        seconds: wall-clock seconds its expansions may take (>= 0; 0 expands nothing).
+    """
+
+    def __init__(self, nodes: int, seconds: float) -> None:
+        if isinstance(nodes, bool) or not isinstance(nodes, int) or nodes < 1:
+            raise InvalidInputError("nodes", "a positive int", nodes)
+        if not seconds >= 0.0:  # NaN too
+            raise InvalidInputError("seconds", "a float >= 0", seconds)
+        self.nodes = nodes
+        self.seconds = float(seconds)
+        self.spent_nodes = 0
+        self.spent_seconds = 0.0
+        self.expansions = 0
+        self.refused = 0
+        """States answered ``unknown`` because the budget was spent."""
+
+    @property
+    def exhausted(self) -> bool:
+        return self.spent_nodes >= self.nodes or self.spent_seconds >= self.seconds
+
+    def charge(self, nodes: int, seconds: float) -> None:
+        """Count one expansion that added ``nodes`` nodes in ``seconds``."""
+        self.expansions += 1
+        self.spent_nodes += nodes
+        self.spent_seconds += seconds
+
+    def __repr__(self) -> str:
+        return (
+            f"ExpansionBudget(nodes={self.spent_nodes}/{self.nodes}, "
+            f"seconds={self.spent_seconds:.3f}/{self.seconds:g}, refused={self.refused})"
+        )
 
 
 @dataclass(frozen=True)
@@ -109,6 +156,9 @@ class Oracle:
         validity: the world's plausibility check for predicted transitions.
         expansion: bounds of an on-demand expansion.
         cache_size: how many on-demand expanded states to remember.
+
+    Methods that may expand take ``budget`` (an :class:`ExpansionBudget`; None: no bound but the
+    expansion's own).
     """
 
     def __init__(
@@ -145,7 +195,14 @@ class Oracle:
         self.safe_masks: NDArray[np.int8] = self.table.safe.astype(np.int8)
         """(N, A) int8, every graph node's safe mask (Gymnasium's convention)."""
         self._expanded: OrderedDict[bytes, _Row] = OrderedDict()
-        self.stats = {"graph_hits": 0, "expansion_cache_hits": 0, "expansions": 0, "unknown": 0}
+        self._unknown: _Row | None = None  # the one row every unjudged state answers (read-only)
+        self.stats = {
+            "graph_hits": 0,
+            "expansion_cache_hits": 0,
+            "expansions": 0,
+            "unknown": 0,
+            "over_budget": 0,
+        }
 
     @property
     def n_actions(self) -> int:
@@ -155,10 +212,12 @@ class Oracle:
     def check_board(self, board: Any) -> NDArray[np.uint8]:
         return check_board(board, self.description.board_shape, self.description.n_cell_values)
 
-    def safe_actions(self, board: Any, *, witness: bool = False) -> StateVerdict:
+    def safe_actions(
+        self, board: Any, *, witness: bool = False, budget: ExpansionBudget | None = None
+    ) -> StateVerdict:
         """Verdicts on every action in ``board``."""
         checked = self.check_board(board)
-        row, source = self._row(checked, witness)
+        row, source = self._row(checked, witness, budget)
         return self._answer(checked, row, source)
 
     def node_verdict(
@@ -173,27 +232,60 @@ class Oracle:
         row = self._graph_row(self.table, node, witness)
         return self._answer(self.graph.boards[node] if board is None else board, row, "graph")
 
-    def is_safe(self, board: Any, action: Any, *, witness: bool = False) -> ActionJudgement:
+    def is_safe(
+        self, board: Any, action: Any, *, witness: bool = False, budget: ExpansionBudget | None = None
+    ) -> ActionJudgement:
         """The verdict on one action."""
         act = check_action(action, self.n_actions)
-        return self.safe_actions(board, witness=witness).actions[act]
+        return self.safe_actions(board, witness=witness, budget=budget).actions[act]
 
-    def safe_mask_batch(self, boards: Any) -> tuple[NDArray[np.int8], list[StateSource]]:
-        """(B, A) int8 safe masks for a batch of boards, and where each came from. Fast path."""
+    def safe_mask_batch(
+        self,
+        boards: Any,
+        *,
+        nodes: NDArray[np.int64] | None = None,
+        budget: ExpansionBudget | None = None,
+    ) -> tuple[NDArray[np.int8], list[StateSource]]:
+        """(B, A) int8 safe masks for a batch of boards, and where each came from. Fast path.
+        ``nodes``: the boards' :meth:`node_ids`, if the caller has looked them up already."""
         checked = self.check_boards(boards)
-        ids = self.node_ids(checked)
-        masks = np.zeros((len(checked), self.n_actions), dtype=np.int8)
-        hit = ids >= 0
-        masks[hit] = self.table.safe[ids[hit]]
-        sources: list[StateSource] = ["graph"] * len(checked)
-        self.stats["graph_hits"] += int(hit.sum())
-        for i in np.flatnonzero(~hit):
-            row, source = self._row(checked[i], witness=False)
+        ids = self.node_ids(checked) if nodes is None else nodes
+        masks = self.graph_masks(ids)  # zero rows (no action safe) where a board is a miss
+        misses = np.flatnonzero(ids < 0)
+        sources = self._batch_sources(len(checked), misses)
+        for i, row, source in self._miss_rows(checked, misses, budget):
             masks[i] = row.safe
             sources[i] = source
         return masks, sources
 
-    def verdict_arrays(self, boards: Any, *, nodes: NDArray[np.int64] | None = None) -> BatchVerdicts:
+    def judge_batch(
+        self,
+        boards: Any,
+        actions: NDArray[np.int64],
+        *,
+        nodes: NDArray[np.int64] | None = None,
+        budget: ExpansionBudget | None = None,
+    ) -> tuple[NDArray[np.bool_], NDArray[np.int64], list[StateSource]]:
+        """(B,) whether checked ``actions[i]`` is safe in ``boards[i]``, its reason code, and
+        where each state's verdicts came from (states outside the graph expanded on demand)."""
+        checked = self.check_boards(boards)
+        ids = self.node_ids(checked) if nodes is None else nodes
+        safe, reasons = self.graph_judgements(ids, actions)
+        misses = np.flatnonzero(ids < 0)
+        safe[misses], reasons[misses] = False, int(Reason.NO_SUCCESSOR)  # unknown until judged
+        sources = self._batch_sources(len(checked), misses)
+        for i, row, source in self._miss_rows(checked, misses, budget):
+            action = int(actions[i])
+            safe[i], reasons[i], sources[i] = row.safe[action], row.reason[action], source
+        return safe, reasons, sources
+
+    def verdict_arrays(
+        self,
+        boards: Any,
+        *,
+        nodes: NDArray[np.int64] | None = None,
+        budget: ExpansionBudget | None = None,
+    ) -> BatchVerdicts:
         """Masks and next states for a batch of boards (B, H, W), as arrays. States in the graph
         are answered by array gathers; others are expanded on demand as in :meth:`safe_actions`.
         ``nodes``: the boards' :meth:`node_ids`, if the caller has looked them up already."""
@@ -201,18 +293,13 @@ class Oracle:
         ids = self.node_ids(checked) if nodes is None else nodes
         misses = np.flatnonzero(ids < 0)
         verdicts = self._gather(np.maximum(ids, 0))  # a miss reads node 0, replaced below
-        masks, has_next, next_boards, sources = (
-            verdicts.safe_masks,
-            verdicts.has_next,
-            verdicts.next_boards,
-            verdicts.sources,
-        )
-        self.stats["graph_hits"] += len(ids) - len(misses)
-        for i in misses:
-            row, source = self._row(checked[i], witness=False)
+        masks, has_next, next_boards = verdicts.safe_masks, verdicts.has_next, verdicts.next_boards
+        masks[misses], has_next[misses], next_boards[misses] = 0, False, 0  # unknown until judged
+        sources = self._batch_sources(len(checked), misses)
+        for i, row, source in self._miss_rows(checked, misses, budget):
             masks[i], has_next[i], sources[i] = row.safe, row.has_next, source
             next_boards[i] = np.where(row.has_next[:, None, None], row.next_boards, 0)
-        return verdicts
+        return BatchVerdicts(masks, next_boards, has_next, sources)
 
     def graph_verdict_arrays(self, nodes: NDArray[np.int64]) -> BatchVerdicts:
         """:meth:`verdict_arrays` of graph nodes (every id a node of the graph): gathers only,
@@ -275,11 +362,59 @@ class Oracle:
         return check_boards(boards, description.board_shape, description.n_cell_values)
 
     # -- internals -----------------------------------------------------------------------------
-    def _row(self, board: NDArray[np.uint8], witness: bool) -> tuple[_Row, StateSource]:
+    def _row(
+        self, board: NDArray[np.uint8], witness: bool, budget: ExpansionBudget | None
+    ) -> tuple[_Row, StateSource]:
         node = self.node_id(board)
         if node is not None:
             self.stats["graph_hits"] += 1
             return self._graph_row(self.table, node, witness), "graph"
+        return self._miss_row(board, witness, budget)
+
+    def _batch_sources(self, count: int, misses: NDArray[np.intp]) -> list[StateSource]:
+        """Sources of a batch before its misses are judged: "graph", "unknown" at ``misses``."""
+        self.stats["graph_hits"] += count - len(misses)
+        sources: list[StateSource] = ["graph"] * count
+        for i in misses.tolist():
+            sources[i] = "unknown"
+        return sources
+
+    def _miss_rows(
+        self, checked: NDArray[np.uint8], misses: NDArray[np.intp], budget: ExpansionBudget | None
+    ) -> Iterator[tuple[int, _Row, StateSource]]:
+        """(index, row, source) of each batch state at ``misses`` (not in the graph) that is
+        cached or expanded now; those left out are unknown (the caller has filled them in).
+        Once the budget is spent, the rest only look in the cache: no row is built for them."""
+        indices = misses.tolist()
+        expandable = self.dynamics is not None or self.observed is not None
+        start = 0
+        while expandable and start < len(indices) and (budget is None or not budget.exhausted):
+            i = indices[start]
+            row, source = self._miss_row(checked[i], False, budget)
+            yield i, row, source
+            start += 1
+        rest = indices[start:]
+        if not rest:
+            return
+        cache = self._expanded
+        hits = 0
+        for i, key in zip(rest, board_keys(checked[rest]), strict=True):
+            cached = cache.get(key)
+            if cached is not None:
+                cache.move_to_end(key)
+                hits += 1
+                yield i, cached, "expanded"
+        self.stats["expansion_cache_hits"] += hits
+        if not expandable:
+            self.stats["unknown"] += len(rest) - hits
+        elif budget is not None:  # unjudged, never cached: a later request may expand them
+            budget.refused += len(rest) - hits
+            self.stats["over_budget"] += len(rest) - hits
+
+    def _miss_row(
+        self, board: NDArray[np.uint8], witness: bool, budget: ExpansionBudget | None
+    ) -> tuple[_Row, StateSource]:
+        """The row of a checked board the graph does not hold: cached, expanded, or unknown."""
         key = board.tobytes()
         cached = self._expanded.get(key)
         if cached is not None and (cached.witness is not None or not witness):
@@ -289,10 +424,20 @@ class Oracle:
         if self.dynamics is None and self.observed is None:
             self.stats["unknown"] += 1
             return self._unknown_row(board), "unknown"
-        return self._expand(board, witness), "expanded"
+        if budget is None:
+            return self._expand(board, witness)[0], "expanded"
+        if budget.exhausted:  # answered unjudged, never cached: a later request may expand it
+            budget.refused += 1
+            self.stats["over_budget"] += 1
+            return self._unknown_row(board), "unknown"
+        started = time.perf_counter()
+        row, added = self._expand(board, witness)
+        budget.charge(added, time.perf_counter() - started)
+        return row, "expanded"
 
-    def _expand(self, board: NDArray[np.uint8], witness: bool) -> _Row:
-        """Imagine from an unknown state, grown onto the main graph, judged, and cached."""
+    def _expand(self, board: NDArray[np.uint8], witness: bool) -> tuple[_Row, int]:
+        """Imagine from an unknown state, grown onto the main graph, judged, and cached; the
+        row and how many nodes the expansion imagined."""
         self.stats["expansions"] += 1
         local = build_graph(
             board,
@@ -315,7 +460,7 @@ class Oracle:
             self._expanded.move_to_end(key)
         while len(self._expanded) > self.cache_size:
             self._expanded.popitem(last=False)
-        return row
+        return row, local.n_nodes
 
     def _graph_row(self, table: VerdictTable, node: int, witness: bool) -> _Row:
         graph = table.graph
@@ -335,8 +480,11 @@ class Oracle:
         )
 
     def _unknown_row(self, board: NDArray[np.uint8]) -> _Row:
+        """No action safe, no successor: one shared row (nothing writes into a row)."""
+        if self._unknown is not None and self._unknown.next_boards.shape[1:] == board.shape:
+            return self._unknown
         a = self.n_actions
-        return _Row(
+        self._unknown = _Row(
             safe=np.zeros(a, dtype=bool),
             reason=np.full(a, Reason.NO_SUCCESSOR, dtype=np.int8),
             next_boards=np.zeros((a, *board.shape), dtype=np.uint8),
@@ -346,6 +494,7 @@ class Oracle:
             confidence=np.zeros(a, dtype=np.float32),
             witness=None,
         )
+        return self._unknown
 
     def _answer(self, board: NDArray[np.uint8], row: _Row, source: StateSource) -> StateVerdict:
         actions = tuple(

@@ -260,4 +260,3 @@ def prepare_world(
     log(f"{env_id}: imagined graph {graph.summary()}")
     oracle = make_oracle(env, graph, dynamics, observed)
     return PreparedWorld(env, dataset, coverage, dynamics, model_info, graph, oracle, timings)
-

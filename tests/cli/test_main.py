@@ -13,12 +13,21 @@ from forethought.errors import InvalidInputError
 
 SUITE_OPTIONS = {
     "core": set(),
-    "service": {"--scenarios", "--single", "--batches", "--batch-size", "--clients", "--per-client"},
+    "service": {"--single", "--batches", "--batch-size", "--clients", "--per-client"},
     "client": {"--url", "--connect", "--queries", "--envs", "--vector-steps", "--pin"},
     "car-racing": {"--car-episodes", "--car-steps", "--car-queries", "--no-service", "--depth", "--margin"},
     "scale": {"--levels", "--rebuild", "--no-build", "--scale-queries", "--scale-exact-level1"},
+    "soak": {
+        "--seconds",
+        "--warmup-seconds",
+        "--sample-seconds",
+        "--http-clients",
+        "--zenoh-clients",
+        "--max-growth",
+    },
 }
-"""Options that belong to one suite only (``--scenario`` is shared by service and client)."""
+"""Options that belong to one suite only (``--scenario`` is shared by service, client and soak,
+``--scenarios`` by service and soak)."""
 
 
 def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:

@@ -127,6 +127,13 @@ def boards() -> np.ndarray:
     return graph.boards[graph.expanded]
 
 
+def replica_of(sample: zenoh.Sample) -> str:
+    """The replica id a reply's attachment names (before any ``;field=value``)."""
+    replica, _ = wire.parse_reply_attachment(sample.attachment.to_bytes() if sample.attachment else None)
+    assert replica is not None, "a reply without the replica's attachment"
+    return replica
+
+
 def test_two_replicas_answer_identically(client: zenoh.Session) -> None:
     everything = json.dumps({"boards": boards().tolist(), "detail": "full", "witness": True}).encode()
     for key, payload in [
@@ -143,9 +150,7 @@ def test_two_replicas_answer_identically(client: zenoh.Session) -> None:
                 timeout=10,
             )
         )
-        answers = {
-            r.ok.attachment.to_bytes().decode(): r.ok.payload.to_bytes() for r in replies if r.ok is not None
-        }
+        answers = {replica_of(r.ok): r.ok.payload.to_bytes() for r in replies if r.ok is not None}
         errors = [r.err.payload.to_bytes()[:300] for r in replies if r.err is not None]
         assert sorted(answers) == ["replica-a", "replica-b"], f"{key}: {len(replies)} replies {errors}"
         assert answers["replica-a"] == answers["replica-b"], f"{key}: the replicas disagree"
@@ -175,7 +180,7 @@ def test_stopping_one_replica_mid_stream_loses_no_query(
         payload = reply.payload.to_bytes()
         expected.setdefault(i % len(states), payload)
         assert payload == expected[i % len(states)], f"query {i}: a different answer"
-        answered_by.append(reply.attachment.to_bytes().decode())
+        answered_by.append(replica_of(reply))
         if i == stream // 3:
             stopped = answered_by[-1]
             stopper = threading.Thread(target=replicas[stopped].stop, args=(stop,))

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
+from pydantic import ValidationError
 
 from forethought.baseline import (
     AllOf,
@@ -20,6 +23,7 @@ from forethought.baseline import (
 )
 from forethought.errors import ConfigurationError, InvalidInputError
 from forethought.pipeline import exact_graph, make_oracle, open_world
+from forethought.server.app import create_app
 from forethought.server.metrics import ServiceMetrics
 from forethought.server.registry import ScenarioRegistry
 from forethought.server.scenarios import (
@@ -177,4 +181,136 @@ def test_unknown_world_fails_validation(make_settings, tmp_path: Path) -> None: 
     )
     registry = ScenarioRegistry(make_settings(scenario_files=[file]), ServiceMetrics())
     with pytest.raises(ConfigurationError, match="scenario 'w': world: expected one of"):
+        registry.validate_configuration()
+
+
+# -- strict specs ------------------------------------------------------------------------------------
+def _with(path: str, value: object, model: dict[str, object] | None = None) -> dict[str, object]:
+    """A valid spec with ``value`` put at the dotted ``path`` (list indices as digits)."""
+    spec: dict[str, object] = {
+        "name": "strict",
+        "world": SOKOBAN,
+        "model": dict(model or {"kind": "exact"}),
+        "baselines": [{"kind": "unsafe", "states": {"kind": "outcome", "terminated": True}}],
+    }
+    *parents, last = path.split(".")
+    node: Any = spec
+    for key in parents:
+        node = node[int(key)] if key.isdigit() else node.setdefault(key, {})
+    node[int(last) if last.isdigit() else last] = value
+    return spec
+
+
+SIMULATOR = {"kind": "simulator"}
+NOT_A_NUMBER = [
+    # (where, value, the model, the field the problem names)
+    ("baselines.0.states.reward_high", False, None, "baselines.0.states.outcome.reward_high"),
+    ("baselines.0.states.reward_low", True, None, "baselines.0.states.outcome.reward_low"),
+    ("baselines.0.states.reward_low", "1.5", None, "baselines.0.states.outcome.reward_low"),
+    ("baselines.0.states.terminated", 1, None, "baselines.0.states.outcome.terminated"),
+    ("baselines.0.horizon", True, None, "baselines.0.horizon"),
+    ("baselines.0.horizon", 3.0, None, "baselines.0.horizon"),
+    ("bounds.max_nodes", True, None, "bounds.max_nodes"),
+    ("bounds.max_depth", False, None, "bounds.max_depth"),
+    ("bounds.confidence_threshold", True, None, "bounds.confidence_threshold"),
+    ("bounds.expansion_max_nodes", 100.0, None, "bounds.expansion_max_nodes"),
+    ("noops", 0, None, "noops"),
+    ("noops", "true", None, "noops"),
+    ("model.depth", True, SIMULATOR, "model.simulator.depth"),
+    ("model.horizon_seconds", False, SIMULATOR, "model.simulator.horizon_seconds"),
+    ("model.stop_speed", True, SIMULATOR, "model.simulator.stop_speed"),
+    ("model.track_cache", 2.5, SIMULATOR, "model.simulator.track_cache"),
+]
+
+
+@pytest.mark.parametrize(("path", "value", "model", "field"), NOT_A_NUMBER)
+def test_specs_take_no_bool_for_a_number_nor_a_number_for_a_bool(
+    path: str, value: object, model: dict[str, object] | None, field: str
+) -> None:
+    body = json.dumps(_with(path, value, model))
+    with pytest.raises(ValidationError) as caught:
+        wire.ScenarioSpec.model_validate_json(body)
+    assert ".".join(str(p) for p in caught.value.errors()[0]["loc"]) == field
+    with pytest.raises(ValidationError):  # the same from a TOML file (Python objects)
+        wire.ScenarioSpec.model_validate(json.loads(body))
+
+
+def test_predicate_cells_and_care_are_strict() -> None:
+    for states in (
+        {"kind": "cell_equals", "cells": [[True, 0]], "value": 1},
+        {"kind": "cell_equals", "cells": [[1.0, 0]], "value": 1},
+        {"kind": "board_pattern", "board": [[1]], "care": [[1]]},
+    ):
+        with pytest.raises(ValidationError):
+            wire.ScenarioSpec.model_validate_json(json.dumps(_with("baselines.0.states", states)))
+
+
+def test_json_ints_still_count_as_floats(tmp_path: Path) -> None:
+    spec = wire.ScenarioSpec.model_validate_json(
+        json.dumps(_with("bounds.confidence_threshold", 1) | {"start": None})
+    )
+    assert spec.bounds.confidence_threshold == 1.0
+    outcome = wire.ScenarioSpec.model_validate_json(json.dumps(_with("baselines.0.states.reward_high", 1)))
+    assert isinstance(outcome.baselines[0].states, wire.OutcomeSpec)
+    assert outcome.baselines[0].states.reward_high == 1.0
+    car = wire.ScenarioSpec.model_validate_json(json.dumps(_with("model.horizon_seconds", 2, SIMULATOR)))
+    assert isinstance(car.model, wire.SimulatorModel) and car.model.horizon_seconds == 2.0
+    toml = tmp_path / "ints.toml"
+    toml.write_text(
+        f'name = "ints"\nworld = "{SOKOBAN}"\nbounds = {{ confidence_threshold = 1 }}\n'
+        'baselines = [{ kind = "unsafe", states = { kind = "outcome", reward_low = 0, reward_high = 1 } }]\n'
+    )
+    (loaded,) = load_scenario_file(toml)
+    assert loaded.bounds.confidence_threshold == 1.0
+
+
+def test_the_admin_api_refuses_a_bool_for_a_reward(make_settings) -> None:  # type: ignore[no-untyped-def]
+    with TestClient(create_app(make_settings())) as client:
+        reply = client.post(
+            "/v1/admin/scenarios",
+            json=_with("baselines.0.states.reward_high", False),
+            headers={"Authorization": "Bearer s3cret"},
+        )
+    assert reply.status_code == 422 and reply.json()["field"] == "baselines.0.states.outcome.reward_high"
+    assert reply.json()["received"] == "False"
+
+
+# -- simulator specs, checked at registration ---------------------------------------------------------
+CAR = "forethought/CarRacing-Discrete-v0"
+OFF_TRACK = [{"kind": "unsafe", "states": {"kind": "named", "name": "off_track"}}]
+BAD_SIMULATOR_SPECS = [
+    ({"world": "forethought/Nope-v0", "baselines": OFF_TRACK}, "world", "a simulator model runs"),
+    ({"world": SOKOBAN, "baselines": OFF_TRACK}, "world", "a simulator model runs"),
+    (
+        {"world": CAR, "baselines": [{"kind": "safe", "states": {"kind": "named", "name": "off_track"}}]},
+        "baselines",
+        "takes exactly",
+    ),
+    ({"world": CAR, "baselines": [{**OFF_TRACK[0], "horizon": 3}]}, "baselines", "takes exactly"),
+    ({"world": CAR, "baselines": OFF_TRACK, "start": [[0]]}, "start", "queries carry the state"),
+]
+
+
+@pytest.mark.parametrize(("fields", "field", "words"), BAD_SIMULATOR_SPECS)
+def test_a_bad_simulator_spec_is_refused_at_registration(  # type: ignore[no-untyped-def]
+    make_settings, fields: dict[str, object], field: str, words: str
+) -> None:
+    spec = {"name": "car-bad", "model": {"kind": "simulator"}, **fields}
+    with TestClient(create_app(make_settings())) as client:
+        reply = client.post("/v1/admin/scenarios", json=spec, headers={"Authorization": "Bearer s3cret"})
+        assert reply.status_code == 422, reply.text
+        assert reply.headers["content-type"] == "application/problem+json"
+        assert reply.json()["field"] == field and words in reply.json()["detail"]
+        jobs = client.get("/v1/admin/jobs", headers={"Authorization": "Bearer s3cret"}).json()["jobs"]
+        assert all(j["scenario"] != "car-bad" for j in jobs), "no job was started"
+        assert client.get("/v1/scenarios/car-bad").status_code == 404
+
+
+def test_a_bad_simulator_spec_in_a_file_fails_the_start_up(make_settings, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    file = tmp_path / "car.json"
+    file.write_text(
+        json.dumps({"name": "car", "world": SOKOBAN, "model": {"kind": "simulator"}, "baselines": OFF_TRACK})
+    )
+    registry = ScenarioRegistry(make_settings(scenario_files=[file]), ServiceMetrics())
+    with pytest.raises(ConfigurationError, match="scenario 'car': world: a simulator model runs"):
         registry.validate_configuration()

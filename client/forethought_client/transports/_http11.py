@@ -4,9 +4,9 @@ The sync and the async HTTP transports share it; each only moves bytes. It speak
 Forethought service needs: one request at a time per connection (no pipelining), bodies framed by
 ``Content-Length`` or ``chunked`` (or, without either, by the connection closing), keep-alive by
 default. That is why it is fast: a request is one pre-built header block plus the body, and a
-response head is read with a few ``str.find`` calls for the four headers that matter
-(``content-length``, ``transfer-encoding``, ``connection``, ``content-type``) instead of a parse
-of every header into a mapping.
+response head is read with a few ``str.find`` calls for the headers that matter
+(``content-length``, ``transfer-encoding``, ``connection``, ``content-type``, and the service's
+``forethought-verdicts-digest``) instead of a parse of every header into a mapping.
 """
 
 from __future__ import annotations
@@ -14,19 +14,26 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from forethought_client.errors import ProtocolError
+from forethought_client.wire import VERDICTS_DIGEST_HEADER
 
 MAX_HEAD_BYTES = 64 * 1024
 """The most bytes a response's status line and headers may take."""
 
 
+_DIGEST = VERDICTS_DIGEST_HEADER.lower()
+_DIGEST_FIELD = f"\r\n{_DIGEST}:".encode()
+
+
 class HTTPResponse(NamedTuple):
-    """A parsed response: status, media type (lower case, no parameters), the whole body, and
-    whether the connection may carry another request."""
+    """A parsed response: status, media type (lower case, no parameters), the whole body,
+    whether the connection may carry another request, and the verdicts that answered (the
+    :data:`~forethought_client.wire.VERDICTS_DIGEST_HEADER` header, None without one)."""
 
     status: int
     media_type: str
     body: bytes
     keep_alive: bool
+    verdicts_digest: str | None = None
 
 
 def _header(head: str, name: str) -> str | None:
@@ -68,7 +75,10 @@ def parse_whole(data: bytes) -> HTTPResponse | None:
         return None
     media_type = (_field(head, b"\r\ncontent-type:") or b"").split(b";", 1)[0].strip().decode("latin-1")
     keep_alive = b"close" not in (_field(head, b"\r\nconnection:") or b"")
-    return HTTPResponse(status, media_type, data[end + 4 :], keep_alive)
+    digest = _field(head, _DIGEST_FIELD)
+    return HTTPResponse(
+        status, media_type, data[end + 4 :], keep_alive, None if digest is None else digest.decode("latin-1")
+    )
 
 
 class ResponseParser:
@@ -77,11 +87,12 @@ class ResponseParser:
     One parser serves one response; make a new one (cheap) for the next request.
     """
 
-    __slots__ = ("_buffer", "_chunked", "_head", "_length", "_until_close")
+    __slots__ = ("_buffer", "_chunked", "_digest", "_head", "_length", "_until_close")
 
     def __init__(self) -> None:
         self._buffer = bytearray()
         self._head: tuple[int, str, bool] | None = None
+        self._digest: str | None = None
         self._length = -1
         self._chunked = False
         self._until_close = False
@@ -107,7 +118,7 @@ class ResponseParser:
         """
         if self._head is not None and self._until_close:
             status, media_type, _ = self._head
-            return HTTPResponse(status, media_type, bytes(self._buffer), False)
+            return HTTPResponse(status, media_type, bytes(self._buffer), False, self._digest)
         raise ProtocolError(
             "the connection closed in the middle of a response"
             if self.started
@@ -148,6 +159,7 @@ class ResponseParser:
                 self._until_close = True
                 keep_alive = False
             self._head = (status, media_type, keep_alive)
+            self._digest = _header(head, _DIGEST)
             return True
 
     def _try_body(self) -> HTTPResponse | None:
@@ -158,10 +170,10 @@ class ResponseParser:
                 return None
             if len(self._buffer) > self._length:
                 raise ProtocolError("more bytes than Content-Length (the server pipelined?)")
-            return HTTPResponse(status, media_type, bytes(self._buffer), keep_alive)
+            return HTTPResponse(status, media_type, bytes(self._buffer), keep_alive, self._digest)
         if self._chunked:
             body = self._dechunk()
-            return None if body is None else HTTPResponse(status, media_type, body, keep_alive)
+            return None if body is None else HTTPResponse(status, media_type, body, keep_alive, self._digest)
         return None  # until close
 
     def _dechunk(self) -> bytes | None:

@@ -37,13 +37,17 @@ class Request(NamedTuple):
 class Response(NamedTuple):
     """An answer: ``ok`` (HTTP 2xx, zenoh ``reply.ok``), the HTTP status if any, and the body.
 
-    A response that is not ok carries a :class:`~forethought_client.wire.Problem` body.
+    A response that is not ok carries a :class:`~forethought_client.wire.Problem` body. A query
+    reply names the verdicts that answered it in ``verdicts_digest`` (the
+    :data:`~forethought_client.wire.VERDICTS_DIGEST_HEADER` header, or the zenoh attachment's
+    ``verdicts`` field; None where the service names none).
     """
 
     ok: bool
     body: bytes
     media_type: str = JSON_MEDIA_TYPE
     status: int | None = None
+    verdicts_digest: str | None = None
 
 
 @runtime_checkable

@@ -104,7 +104,9 @@ class _Heads:
 
 
 def _to_response(parsed: HTTPResponse) -> Response:
-    return Response(200 <= parsed.status < 300, parsed.body, parsed.media_type, parsed.status)
+    return Response(
+        200 <= parsed.status < 300, parsed.body, parsed.media_type, parsed.status, parsed.verdicts_digest
+    )
 
 
 class _Stale(Exception):
@@ -158,7 +160,13 @@ class HTTPTransport:
                 self._pool.append(sock)
             else:
                 self._discard(sock)
-            return Response(200 <= parsed.status < 300, parsed.body, parsed.media_type, parsed.status)
+            return Response(
+                200 <= parsed.status < 300,
+                parsed.body,
+                parsed.media_type,
+                parsed.status,
+                parsed.verdicts_digest,
+            )
 
     def close(self) -> None:
         self._closed = True

@@ -27,7 +27,13 @@ from forethought_client.errors import (
     ServiceUnavailableError,
 )
 from forethought_client.transports.base import Request, Response
-from forethought_client.wire import JSON_MEDIA_TYPE, KEY_PREFIX, PROBLEM_MEDIA_TYPE, key_expr
+from forethought_client.wire import (
+    JSON_MEDIA_TYPE,
+    KEY_PREFIX,
+    PROBLEM_MEDIA_TYPE,
+    key_expr,
+    parse_reply_attachment,
+)
 
 __all__ = ["COMPACT_RUNTIME", "ZenohTransport", "prefer_compact_runtime", "session_config"]
 
@@ -177,7 +183,14 @@ class ZenohTransport:
             for reply in replies:
                 sample = reply.ok
                 if sample is not None:
-                    return Response(True, sample.payload.to_bytes(), self._media_type(sample.encoding))
+                    body = sample.payload.to_bytes()
+                    return Response(
+                        True,
+                        body,
+                        self._media_type(sample.encoding),
+                        None,
+                        _verdicts_digest(sample.attachment),
+                    )
                 error = reply.err
                 return Response(False, error.payload.to_bytes(), self._media_type(error.encoding))
         except self._zenoh.ZError as exc:
@@ -228,3 +241,11 @@ class ZenohTransport:
         text = str(encoding) if encoding is not None else ""
         text = text.split(";", 1)[0].strip().lower()
         return text or JSON_MEDIA_TYPE
+
+
+def _verdicts_digest(attachment: Any) -> str | None:
+    """The verdicts a reply names in its attachment (``wire.reply_attachment``), or None."""
+    if attachment is None:
+        return None
+    _, fields = parse_reply_attachment(attachment.to_bytes())
+    return fields.get("verdicts")

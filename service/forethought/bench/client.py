@@ -16,7 +16,11 @@ rounds so that a noisy, shared machine slows them all alike:
 * ``client zenoh``: the shipped client over zenoh.
 
 Then vector-environment steps per second: a ``SyncVectorEnv`` of Sokoban level 0 under a random
-policy, without the shield and with it (one binary batch query per step) over both transports.
+policy, without the shield and with it over both transports, timed after ``--vector-warmup``
+steps (its first episodes): with the client's answer cache (the default: a step whose boards
+it has seen costs no query) and without it (``answer_cache=False``: one binary batch query per
+step). The line: shielded over HTTP with the cache at least :data:`VECTOR_LINE` of the
+unshielded steps per second.
 
 The service is started here (exact-model scenarios, loopback, free ports) unless ``--url`` and
 ``--connect`` name a running one. A service started here runs pinned to one CPU and the bench to
@@ -83,9 +87,17 @@ class LocalService:
     Args:
         folder: where its scenario file, home (graph cache) and log go (a temporary folder if None).
         scenarios: the scenario file's text (default: :data:`EXACT_SCENARIOS`).
+        env: environment variables for the service on top of this process's (e.g.
+            ``FORETHOUGHT_ADMIN_TOKEN``).
     """
 
-    def __init__(self, folder: Path | None = None, scenarios: str = EXACT_SCENARIOS) -> None:
+    def __init__(
+        self,
+        folder: Path | None = None,
+        scenarios: str = EXACT_SCENARIOS,
+        env: dict[str, str] | None = None,
+    ) -> None:
+        self.env = dict(env or {})
         self.folder = Path(folder or tempfile.mkdtemp(prefix="forethought-client-"))
         self.folder.mkdir(parents=True, exist_ok=True)
         self.scenario_file = self.folder / "scenarios.toml"
@@ -110,7 +122,7 @@ class LocalService:
         argv = [sys.executable, "-m", "forethought.cli.main", "serve", "--port", str(self.http_port)]
         argv += ["--zenoh-listen", self.endpoint, "--no-defaults", "--scenarios", str(self.scenario_file)]
         argv += ["--home", str(self.folder / "home")]
-        env = {**os.environ, "FORETHOUGHT_LOG_LEVEL": "warning"}
+        env = {**os.environ, "FORETHOUGHT_LOG_LEVEL": "warning", **self.env}
         with open(self.folder / "service.log", "ab") as log:
             self.process = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env)
         self._wait_ready(timeout)
@@ -344,10 +356,16 @@ def library_line(latency: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 
 # -- vector environments ---------------------------------------------------------------------------
+VECTOR_LINE = 0.5
+"""The shielded vector env over HTTP (answer cache on, after the warm-up) must step at least this
+fraction of the unshielded steps per second."""
+
+
 def bench_vector(
-    url: str, endpoint: str, scenario: str, envs: int, steps: int, seed: int = 0
+    url: str, endpoint: str, scenario: str, envs: int, steps: int, seed: int = 0, warmup: int = 300
 ) -> dict[str, Any]:
-    """Vector steps per second of a random policy, unshielded and shielded over each transport."""
+    """Vector steps per second of a random policy, unshielded and shielded over each transport
+    (with the client's answer cache, and without it), each timed after ``warmup`` steps."""
     import gymnasium as gym
 
     from forethought.envs import register_envs
@@ -359,21 +377,36 @@ def bench_vector(
     def make() -> Any:
         return gym.vector.SyncVectorEnv([lambda: gym.make(world, **kwargs) for _ in range(envs)])
 
-    def run(env: Any) -> float:
+    def run(env: Any, shield: Any = None) -> float:
         rng = np.random.default_rng(seed)
         env.reset(seed=seed)
         n = int(env.single_action_space.n)
+        for _ in range(warmup):  # the first episodes: what the answer cache learns from
+            env.step(rng.integers(n, size=envs))
+        asked = (shield.stats.queries, shield.stats.cached) if shield is not None else (0, 0)
         start = time.perf_counter()
         for _ in range(steps):
             env.step(rng.integers(n, size=envs))
         elapsed = time.perf_counter() - start
         env.close()
+        if shield is not None:  # the timed steps that cost no query
+            queries, cached = shield.stats.queries - asked[0], shield.stats.cached - asked[1]
+            no_query[shield] = cached / max(queries, 1)
         return steps / elapsed
 
-    report: dict[str, Any] = {"envs": envs, "steps": steps, "unshielded": run(make())}
-    for name, client in (("http", Client(url)), ("zenoh", Client.zenoh([endpoint]))):
-        with client:
-            report[f"shielded {name}"] = run(ShieldVectorWrapper(make(), Shield(client, scenario)))
+    no_query: dict[Any, float] = {}
+    report: dict[str, Any] = {"envs": envs, "steps": steps, "warmup": warmup, "unshielded": run(make())}
+    for cache in (True, False):
+        suffix = "" if cache else ", no cache"
+        options: dict[str, Any] = {} if cache else {"answer_cache": False}
+        for name, client in (
+            ("http", Client(url, **options)),
+            ("zenoh", Client.zenoh([endpoint], **options)),
+        ):
+            with client:
+                shield = Shield(client, scenario)
+                report[f"shielded {name}{suffix}"] = run(ShieldVectorWrapper(make(), shield), shield)
+                report[f"shielded {name}{suffix} no query"] = no_query[shield]
     return report
 
 
@@ -388,6 +421,12 @@ def add_client_bench_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--queries", type=int, default=2000, help="queries per latency candidate")
     group.add_argument("--envs", type=int, default=8, help="copies in the vector environment")
     group.add_argument("--vector-steps", type=int, default=500, help="vector steps per run")
+    group.add_argument(
+        "--vector-warmup",
+        type=int,
+        default=300,
+        help="vector steps before each run is timed (its first episodes; default 300)",
+    )
     group.add_argument(
         "--pin",
         default="auto",
@@ -428,7 +467,8 @@ def run_client_bench(args: argparse.Namespace, log: Callable[[str], None]) -> di
         log(f"latency: {args.queries} queries per candidate")
         latency = bench_latency(url, endpoint, scenario, np.asarray(board), 0, args.queries)
         log(f"vector: {args.envs} copies, {args.vector_steps} steps per run")
-        vector = bench_vector(url, endpoint, scenario, args.envs, args.vector_steps)
+        warmup = getattr(args, "vector_warmup", 300)
+        vector = bench_vector(url, endpoint, scenario, args.envs, args.vector_steps, warmup=warmup)
     finally:
         if service is not None:
             service.stop()
@@ -446,6 +486,9 @@ def run_client_bench(args: argparse.Namespace, log: Callable[[str], None]) -> di
         checks[f"{query}: client zenoh p50 < client http p50"] = (
             table["client zenoh"]["p50_us"] < table["client http"]["p50_us"]
         )
+    checks[f"vector: shielded http (answer cache) >= {VECTOR_LINE:.0%} of unshielded steps/s"] = (
+        vector["shielded http"] >= VECTOR_LINE * vector["unshielded"]
+    )
     report = {
         "scenario": scenario,
         "pinned": None if pinned is None else {"service_cpu": pinned[0], "client_cpu": pinned[1]},
@@ -509,9 +552,25 @@ def format_table(report: dict[str, Any]) -> str:
             )
         lines.append("")
     vector = report["vector"]
-    lines.append(f"vector env ({vector['envs']} copies, {vector['steps']} steps): vector steps/s")
-    for name in ("unshielded", "shielded http", "shielded zenoh"):
-        lines.append(f"  {name:<24}{vector[name]:>9.0f}")
+    lines.append(
+        f"vector env ({vector['envs']} copies, {vector['steps']} steps after {vector['warmup']}): "
+        "vector steps/s"
+    )
+    lines.append(f"  {'':<28}{'steps/s':>9}{'x unshielded':>14}{'no query':>10}")
+    names = [
+        "unshielded",
+        "shielded http",
+        "shielded zenoh",
+        "shielded http, no cache",
+        "shielded zenoh, no cache",
+    ]
+    for name in names:
+        if name not in vector:
+            continue
+        ratio = vector[name] / vector["unshielded"]
+        cached = vector.get(f"{name} no query")
+        share = f"{cached:>10.0%}" if cached is not None else f"{'':>10}"
+        lines.append(f"  {name:<28}{vector[name]:>9.0f}{ratio:>14.2f}{share}")
     lines.append("")
     lines.append(f"HTTP paths against the client line (p50 <= {CLIENT_LINE} x raw socket, every query):")
     for name, verdict in report["libraries"].items():

@@ -11,7 +11,10 @@ Measured: single safe-actions queries (p50, p99) with a raw keep-alive HTTP clie
 zenoh ``get``, floors and service in alternating blocks; masks-next queries (batches of 16
 binary boards answered with their masks and next boards, the shielded learner's per-step query;
 p50, p99 against floors answering as many bytes); batches of 1,024 states in the binary encoding
-(states/s); then N concurrent client processes x M queries on each transport (errors, p50, p99).
+(states/s); then N concurrent client processes x M queries on each transport (errors, p50, p99);
+then bounded work (docs/service.md, "Bounded work"): the service process's CPU time (from
+``/proc/<pid>/stat``) for one maximum-size binary batch of random boards the graph does not hold,
+and a single query's p99 while 4 such batches are answered in parallel against its quiet p99.
 The states queried are the scenario's reachable states that its graph holds.
 """
 
@@ -227,6 +230,154 @@ def _client_worker(job: tuple[str, int | str, list[bytes], int]) -> tuple[list[f
     finally:
         session.close()
     return latencies, errors, first
+
+
+def process_cpu_seconds(pid: int) -> float:
+    """User plus system CPU seconds of process ``pid`` so far, every thread's (``/proc/<pid>/stat``)."""
+    with open(f"/proc/{pid}/stat", "rb") as stat:
+        fields = stat.read().rsplit(b")", 1)[1].split()  # after the command name, which may hold spaces
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)
+
+
+def _flood_worker(port: int, requests: list[bytes], barrier: Any, done: Any, results: Any) -> None:
+    """One of the parallel batches of the bounded-work phase (its own process): one request per
+    round, sent when every worker and the measuring client meet at ``barrier``."""
+    from forethought_client.wire import decode_masks
+
+    client = RawHTTP(port)
+    for request in requests:
+        barrier.wait()
+        t0 = time.perf_counter()
+        status, body = client.request(request)
+        elapsed = time.perf_counter() - t0
+        with done.get_lock():
+            done.value += 1
+        summary: dict[str, Any] = {"status": status, "seconds": elapsed}
+        if status == 200:
+            summary.update(_source_counts(*decode_masks(body)))
+        else:
+            summary["problem"] = body[:200].decode(errors="replace")
+        results.put(summary)
+    client.close()
+
+
+def _source_counts(masks: NDArray[np.int8], sources: list[str]) -> dict[str, int]:
+    """How many states came from where, and how many ``unknown`` ones hold a safe action (must be 0)."""
+    unknown = np.array([s == "unknown" for s in sources], dtype=bool)
+    return {
+        "graph": sources.count("graph"),
+        "expanded": sources.count("expanded"),
+        "unknown": int(unknown.sum()),
+        "unknown_with_a_safe_action": int(masks[unknown].any(axis=1).sum()),
+    }
+
+
+def bounded_work(
+    pid: int,
+    port: int,
+    batch_path: str,
+    single_requests: list[bytes],
+    shape: tuple[int, int],
+    n_cells: int,
+    *,
+    batch_size: int,
+    parallel: int,
+    rounds: int,
+    quiet_seconds: float,
+) -> dict[str, Any]:
+    """The bounded-work phase (service process ``pid``, HTTP ``port``).
+
+    First one batch of ``batch_size`` random boards (none in the graph) alone: the service's CPU
+    seconds for it. Then ``rounds`` rounds of: ``parallel`` such batches sent at once from as many
+    processes while one client sends single queries (graph states) until they are answered
+    ("loaded"), then single queries for ``quiet_seconds`` ("quiet", while the client's expansion
+    bucket refills). Quiet and loaded latencies are pooled over the rounds, so a drift of the
+    machine's load reaches both."""
+    from forethought_client.wire import BOARDS_MEDIA_TYPE, decode_masks, encode_boards
+
+    rng = np.random.default_rng(22)
+
+    def off_graph_batch() -> bytes:
+        boards = rng.integers(0, n_cells, (batch_size, *shape), dtype=np.uint8)
+        return post_request(batch_path, encode_boards(boards), BOARDS_MEDIA_TYPE, port)
+
+    client = RawHTTP(port)
+    k = len(single_requests)
+    sent = 0
+
+    def ask() -> float:
+        nonlocal sent
+        t = time.perf_counter()
+        status, body = client.request(single_requests[sent % k])
+        sent += 1
+        if status != 200:
+            raise RuntimeError(f"bounded work: a single query got {status}: {body[:200]!r}")
+        return time.perf_counter() - t
+
+    def quiet_window(seconds: float) -> list[float]:
+        deadline = time.perf_counter() + seconds
+        return [ask() for _ in iter(lambda: time.perf_counter() < deadline, False)]
+
+    quiet_window(1.0)  # warm-up
+    request = off_graph_batch()
+    cpu0, t0 = process_cpu_seconds(pid), time.perf_counter()
+    status, body = client.request(request)
+    one_wall, one_cpu = time.perf_counter() - t0, process_cpu_seconds(pid) - cpu0
+    if status != 200:
+        raise RuntimeError(f"bounded work: a batch of {batch_size} got {status}: {body[:200]!r}")
+    one = {"cpu_s": one_cpu, "wall_s": one_wall, **_source_counts(*decode_masks(body))}
+
+    context = multiprocessing.get_context("spawn")
+    barrier, done, results = context.Barrier(parallel + 1), context.Value("i", 0), context.Queue()
+    workers = [
+        context.Process(
+            target=_flood_worker,
+            args=(port, [off_graph_batch() for _ in range(rounds)], barrier, done, results),
+        )
+        for _ in range(parallel)
+    ]
+    for worker in workers:
+        worker.start()
+    quiet: list[float] = quiet_window(quiet_seconds)  # the bucket refills after the first batch
+    loaded: list[float] = []
+    batches: list[dict[str, Any]] = []
+    load_cpu = load_wall = 0.0
+    try:
+        for round_ in range(rounds):
+            barrier.wait(timeout=120)
+            cpu0, t0 = process_cpu_seconds(pid), time.perf_counter()
+            while done.value < parallel * (round_ + 1):
+                loaded.append(ask())
+            load_wall += time.perf_counter() - t0
+            batches += [results.get(timeout=60) for _ in workers]
+            load_cpu += process_cpu_seconds(pid) - cpu0
+            quiet += quiet_window(quiet_seconds)
+    finally:
+        for worker in workers:
+            worker.join(10)
+            if worker.is_alive():
+                worker.terminate()
+        client.close()
+    quiet_p99 = float(np.percentile(np.asarray(quiet) * 1e6, 99))
+    loaded_p99 = float(np.percentile(np.asarray(loaded) * 1e6, 99)) if loaded else float("nan")
+    totals = {
+        name: sum(b.get(name, 0) for b in batches)
+        for name in ("graph", "expanded", "unknown", "unknown_with_a_safe_action")
+    }
+    return {
+        "batch_size": batch_size,
+        "one": one,
+        "parallel": parallel,
+        "rounds": rounds,
+        "batch_statuses": sorted({b["status"] for b in batches}),
+        "batch_seconds_max": max(b["seconds"] for b in batches),
+        "batches": totals,
+        "load_cpu_s_per_round": load_cpu / rounds,
+        "load_wall_s_per_round": load_wall / rounds,
+        "quiet": _percentiles(quiet),
+        "loaded": _percentiles(loaded) if loaded else {"n": 0},
+        "ratio_p99": loaded_p99 / quiet_p99,
+    }
 
 
 def concurrent(jobs: list[tuple[str, int | str, list[bytes], int]]) -> dict[str, Any]:
@@ -473,6 +624,26 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
         conc_http = concurrent([("http", http_port, service_requests, per_client)] * clients)
         log(f"{clients} concurrent clients x {per_client} queries over zenoh")
         conc_zenoh = concurrent([("zenoh", f"{service_zenoh} {key}", bodies, per_client)] * clients)
+
+        # bounded work ---------------------------------------------------------------------------
+        bounded = None
+        if args.bounded_parallel > 0:
+            log(
+                f"bounded work: a batch of {args.bounded_batch_size} random off-graph boards, then "
+                f"{args.bounded_rounds} rounds of {args.bounded_parallel} in parallel beside single queries"
+            )
+            bounded = bounded_work(
+                service.popen.pid,
+                http_port,
+                f"{path}/safe-actions/batch",
+                service_requests,
+                (int(description["board_shape"][0]), int(description["board_shape"][1])),
+                len(description["cell_names"]),
+                batch_size=args.bounded_batch_size,
+                parallel=args.bounded_parallel,
+                rounds=args.bounded_rounds,
+                quiet_seconds=args.bounded_quiet_seconds,
+            )
     finally:
         for open_session in (session, next_session):
             if open_session is not None:
@@ -520,6 +691,7 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
             "zenoh": {**_percentiles(batches["zenoh"]), "states_per_s": states_per_s(batches["zenoh"])},
         },
         "concurrency": {"clients": clients, "per_client": per_client, "http": conc_http, "zenoh": conc_zenoh},
+        "bounded_work": bounded,
     }
     for transport in ("http", "zenoh"):
         single = report[f"{transport}_single"]
@@ -534,6 +706,13 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
         "http_concurrency_0_errors": conc_http["errors"] == 0,
         "zenoh_concurrency_0_errors": conc_zenoh["errors"] == 0,
     }
+    if bounded is not None:  # the loaded p99 is informational: see format_table
+        report["checks"]["bounded_batch_at_most_1s_cpu_never_safe_unknown"] = (
+            bounded["one"]["cpu_s"] <= 1.0
+            and bounded["one"]["unknown_with_a_safe_action"] == 0
+            and bounded["batches"]["unknown_with_a_safe_action"] == 0
+            and bounded["batch_statuses"] == [200]
+        )
     report["table"] = format_table(report)
     return report
 
@@ -594,6 +773,25 @@ def format_table(report: dict[str, Any]) -> str:
             f"{label} {conc['clients']} clients x {conc['per_client']:<6} queries   {row['p50_us']:9.0f} "
             f"{row['p99_us']:9.0f} {row['queries_per_s']:9.0f}  {row['errors']} "
             f"{mark(checks[f'{transport}_concurrency_0_errors'])}"
+        )
+    bounded = report.get("bounded_work")
+    if bounded is not None:
+        one = bounded["one"]
+        lines.append(f"{'':34} {'CPU s':>9} {'wall s':>9} {'expanded':>9}  unknown (none safe)")
+        lines.append(
+            f"HTTP  batch {bounded['batch_size']} off-graph, binary {one['cpu_s']:9.2f} {one['wall_s']:9.2f} "
+            f"{one['expanded']:9d}  {one['unknown']} "
+            f"{mark(checks['bounded_batch_at_most_1s_cpu_never_safe_unknown'])} (<= 1 s CPU)"
+        )
+        quiet, loaded = bounded["quiet"], bounded["loaded"]
+        within = bounded["ratio_p99"] <= 2.0
+        lines.append(f"{'':34} {'p50 µs':>9} {'p99 µs':>9} {'vs quiet':>9}")
+        lines.append(f"HTTP  single, quiet                 {quiet['p50_us']:9.0f} {quiet['p99_us']:9.0f}")
+        lines.append(
+            f"HTTP  single, {bounded['parallel']} such batches beside  {loaded['p50_us']:9.0f} "
+            f"{loaded['p99_us']:9.0f} {bounded['ratio_p99']:8.2f}x  {'ok' if within else 'over'} "
+            f"(p99 <= 2x, informational; {bounded['rounds']} rounds, "
+            f"{bounded['load_cpu_s_per_round']:.2f} s CPU each)"
         )
     return "\n".join(lines)
 

@@ -27,3 +27,17 @@ def add_service_bench_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--clients", type=int, default=8, help="concurrent clients (processes)")
     group.add_argument("--per-client", type=int, default=5000, help="queries per concurrent client")
     group.add_argument("--ready-timeout", type=float, default=900.0, help="seconds to wait for the service")
+    group.add_argument(
+        "--bounded-parallel", type=int, default=4,
+        help="bounded work: batches of random off-graph boards sent at once (default 4; 0 skips the phase)",
+    )  # fmt: skip
+    group.add_argument(
+        "--bounded-batch-size", type=int, default=8192,
+        help="bounded work: boards per batch (default 8192, the service's default max_batch)",
+    )  # fmt: skip
+    group.add_argument("--bounded-rounds", type=int, default=3, help="bounded work: rounds (default 3)")
+    group.add_argument(
+        "--bounded-quiet-seconds", type=float, default=4.0,
+        help="bounded work: seconds of quiet single queries after each round (default 4, the time a "
+        "client's expansion bucket takes to refill)",
+    )  # fmt: skip

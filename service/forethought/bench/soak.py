@@ -185,7 +185,13 @@ def run_soak(args: argparse.Namespace, log: Any) -> dict[str, Any]:
         serve += ["--scenarios", str(Path(file).resolve())]
     if args.scenario_files:
         serve.append("--no-defaults")
-    service: Process = start("service", serve, folder, {"FORETHOUGHT_LOG_LEVEL": "warning"})
+    # On loopback every client has the same address, so the service would count the soak's clients
+    # as one (docs/service.md, Bounded work): its pending-query limit is raised to one per client.
+    env = {
+        "FORETHOUGHT_LOG_LEVEL": "warning",
+        "FORETHOUGHT_CLIENT_MAX_PENDING": str(max(4, args.http_clients + args.zenoh_clients)),
+    }
+    service: Process = start("service", serve, folder, env)
     try:
         log(f"starting the service (HTTP {http_port}, zenoh {endpoint}); logs in {folder}")
         wait_http(http_port, "/readyz", args.ready_timeout, service)

@@ -40,10 +40,12 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from forethought import __version__
 from forethought.errors import ForethoughtError
+from forethought.server.admission import Admission
 from forethought.server.encoding import Reply
 from forethought.server.errors import (
     ForbiddenError,
     PayloadTooLargeError,
+    TooManyRequestsError,
     UnauthorizedError,
 )
 from forethought.server.metrics import CONTENT_TYPE, ServiceMetrics
@@ -51,6 +53,7 @@ from forethought.server.operations import answer, media_kind
 from forethought.server.problems import problem_bytes, problem_for, problem_from_validation
 from forethought.server.registry import ScenarioRegistry
 from forethought.server.settings import ServiceSettings, get_settings
+from forethought.server.verdicts_digest import verdicts_digest
 from forethought_client import wire
 from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
@@ -75,6 +78,7 @@ Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 _OUTCOME = "forethought.outcome"  # scope key: a one-item list the error handlers write the code into
+_DIGEST_HEADER = wire.VERDICTS_DIGEST_HEADER.lower().encode()
 
 
 # -- dependencies ---------------------------------------------------------------------------------
@@ -214,7 +218,8 @@ def problem_response(
 
 def _install_error_handlers(app: FastAPI) -> None:
     async def on_ours(request: Request, exc: Exception) -> Response:
-        return problem_response(problem_for(exc, request.url.path), request)
+        headers = {"Retry-After": str(exc.retry_after)} if isinstance(exc, TooManyRequestsError) else None
+        return problem_response(problem_for(exc, request.url.path), request, headers)
 
     async def on_request_validation(request: Request, exc: Exception) -> Response:
         errors = exc.errors() if isinstance(exc, RequestValidationError) else []
@@ -303,6 +308,7 @@ def _answers(name: str | None, *errors: int, status: int = 200, binary: bool = F
         413: "Body or batch over the limit.",
         415: "Unsupported media type.",
         422: "The body does not fit the schema or the scenario (shape, cell values, actions).",
+        429: "The client has as many queries that expand states in progress as it may (Retry-After).",
         503: "The scenario is still being built.",
     }
     out: dict[int | str, Any] = {}
@@ -319,7 +325,7 @@ def _answers(name: str | None, *errors: int, status: int = 200, binary: bool = F
     return out
 
 
-_QUERY_ERRORS = (400, 404, 413, 415, 422, 503)
+_QUERY_ERRORS = (400, 404, 413, 415, 422, 429, 503)
 _ADMIN_ERRORS = (401, 403)
 
 
@@ -380,10 +386,24 @@ def _add_examples(document: dict[str, Any]) -> None:
 async def _query(operation: str, request: Request) -> Response:
     body = await request.body()
     scenario: str = request.path_params["scenario"]
-    reply = answer(request.app.state.registry, scenario, operation, body, request.headers.get("content-type"))
+    state = request.app.state
+    peer = request.scope.get("client")  # (host, port); the host is the client (docs: Bounded work)
+    digest = verdicts_digest(state.registry, scenario)  # before the answer (see verdicts_digest)
+    reply = answer(
+        state.registry,
+        scenario,
+        operation,
+        body,
+        request.headers.get("content-type"),
+        client=peer[0] if peer else "unknown",
+        admission=state.admission,
+    )
     if not isinstance(reply, Reply):  # expands states or rebuilds the scenario: off the loop
         reply = await run_in_threadpool(reply)
-    return Response(reply.payload, media_type=reply.media_type)
+    response = Response(reply.payload, media_type=reply.media_type)
+    if digest is not None:  # which verdicts answered: a client may keep them (docs/client.md)
+        response.raw_headers.append((_DIGEST_HEADER, digest.encode()))
+    return response
 
 
 _QUERY_ROUTES = (
@@ -592,7 +612,7 @@ def create_app(settings: ServiceSettings | None = None, *, serve_zenoh: bool | N
         if zenoh_on:
             from forethought.server.zenoh_adapter import ZenohAdapter
 
-            adapter = ZenohAdapter(registry, metrics)
+            adapter = ZenohAdapter(registry, metrics, admission=app.state.admission)  # one set of limits
             adapter.open()
         try:
             yield
@@ -611,6 +631,7 @@ def create_app(settings: ServiceSettings | None = None, *, serve_zenoh: bool | N
         generate_unique_id_function=lambda route: route.name,
     )
     app.state.settings = resolved
+    app.state.admission = Admission(resolved)
     _add_query_routes(app)
     app.include_router(router)
 

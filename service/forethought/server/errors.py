@@ -13,7 +13,8 @@
         ├── ScenarioExistsError        a name already registered
         ├── UnknownJobError            no build job with that id
         ├── UnauthorizedError          an admin operation without a bearer token
-        └── ForbiddenError             a wrong token, or admin disabled
+        ├── ForbiddenError             a wrong token, or admin disabled
+        └── TooManyRequestsError       a client over its limit of queries in progress (429)
 
 Each has a stable ``code`` (listed in :data:`forethought_client.wire.ERROR_CODES`); the HTTP status
 that goes with each code lives in :mod:`forethought.server.problems`.
@@ -74,3 +75,19 @@ class UnauthorizedError(ServiceError):
 
 class ForbiddenError(ServiceError):
     code = "forbidden"
+
+
+class TooManyRequestsError(ServiceError):
+    """A client has as many queries in progress as it may (``client_max_pending``).
+
+    Args:
+        message: what was over the limit.
+        retry_after: whole seconds after which the client may try again (HTTP ``Retry-After``,
+            ``retry_after`` in the problem body).
+    """
+
+    code = "too_many_requests"
+
+    def __init__(self, message: str, retry_after: int = 1) -> None:
+        super().__init__(message, retry_after=retry_after)
+        self.retry_after = retry_after

@@ -3,9 +3,11 @@
 An adapter calls :func:`answer` with the scenario, the operation, the body and its media type.
 It gets a :class:`~forethought.server.encoding.Reply`, ready to send, when the answer needs no
 expansion and no scenario rebuild; otherwise a :data:`Pending` function that produces the reply
-and must run off the adapter's event loop or callback thread. Either way the reply cache, the
-scenario's runtime and the metrics are taken care of here; errors are the typed exceptions the
-adapters turn into problem details.
+and must run off the adapter's event loop or callback thread. A pending answer is admitted
+first for the query's client (:mod:`~forethought.server.admission`: a 429 past the client's
+concurrency limit) and runs within the expansion budget its ticket holds. Either way the reply
+cache, the scenario's runtime and the metrics are taken care of here; errors are the typed
+exceptions the adapters turn into problem details.
 
 Decoding happens here (:func:`prepare`); the bytes sent come from
 :mod:`~forethought.server.encoding`; verdicts from the scenario's runtime.
@@ -18,7 +20,9 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from forethought.oracle import ExpansionBudget
 from forethought.server import encoding
+from forethought.server.admission import Admission
 from forethought.server.encoding import Reply
 from forethought.server.errors import (
     BatchTooLargeError,
@@ -42,7 +46,7 @@ from forethought_client.wire import (
     decode_boards,
 )
 
-__all__ = ["QUERY_OPERATIONS", "Pending", "answer", "media_kind", "prepare"]
+__all__ = ["QUERY_OPERATIONS", "Pending", "Work", "answer", "media_kind", "prepare"]
 
 QUERY_OPERATIONS = ("safe-actions", "is-safe", "safe-actions/batch", "is-safe/batch")
 SINGLE_OPERATIONS = frozenset({"safe-actions", "is-safe"})
@@ -51,21 +55,33 @@ SINGLE_OPERATIONS = frozenset({"safe-actions", "is-safe"})
 Pending = Callable[[], Reply]
 """The rest of an answer that expands states or rebuilds a scenario: run it off the loop."""
 
+Work = Callable[[ExpansionBudget | None], Reply]
+"""What :func:`prepare` leaves to do, within an expansion budget (None: unbounded)."""
+
 # zenoh's default encoding (no encoding set) and the usual JSON spellings all mean JSON here.
 _JSON_TYPES = frozenset({"application/json", "text/json", "zenoh/bytes", "zenoh/string", ""})
 
 
 def answer(
-    registry: ScenarioRegistry, scenario: str, operation: str, body: bytes, media_type: str | None
+    registry: ScenarioRegistry,
+    scenario: str,
+    operation: str,
+    body: bytes,
+    media_type: str | None,
+    *,
+    client: str,
+    admission: Admission,
 ) -> Reply | Pending:
     """Answer one query: the reply now, or the :data:`Pending` work that makes it.
 
     A single query whose exact bytes were answered from the graph before comes from the reply
-    cache without being parsed. Every reply, now or pending, is counted in the metrics.
+    cache without being parsed. Every reply, now or pending, is counted in the metrics. Pending
+    work is admitted for ``client`` by ``admission`` before it is returned; run it exactly once
+    (it releases its ticket).
 
     Raises:
         UnknownScenarioError, UnknownOperationError, UnsupportedEncodingError,
-        MalformedRequestError, PayloadTooLargeError, BatchTooLargeError,
+        MalformedRequestError, PayloadTooLargeError, BatchTooLargeError, TooManyRequestsError,
         pydantic.ValidationError, InvalidInputError (and its subclasses); a pending function
         raises these too, and ScenarioNotReadyError.
     """
@@ -85,16 +101,28 @@ def answer(
 
     max_batch = registry.settings.max_batch
     runtime = registry.cached_runtime(registry.entry(scenario))
+    work: Work
     if runtime is None:  # evicted or not ready: the registry rebuilds it or says why, off the loop
-        return lambda: done(_now(prepare(registry.runtime(scenario), operation, body, media_type, max_batch)))
-    prepared = prepare(runtime, operation, body, media_type, max_batch)
-    if isinstance(prepared, Reply):
-        return done(prepared)
-    return lambda: done(prepared())
+
+        def work(budget: ExpansionBudget | None) -> Reply:
+            return _now(prepare(registry.runtime(scenario), operation, body, media_type, max_batch), budget)
+
+    else:
+        prepared = prepare(runtime, operation, body, media_type, max_batch)
+        if isinstance(prepared, Reply):
+            return done(prepared)
+        work = prepared
+    ticket = admission.admit(client)
+
+    def pending() -> Reply:
+        with ticket as budget:
+            return done(work(budget))
+
+    return pending
 
 
-def _now(prepared: Reply | Pending) -> Reply:
-    return prepared if isinstance(prepared, Reply) else prepared()
+def _now(prepared: Reply | Work, budget: ExpansionBudget | None) -> Reply:
+    return prepared if isinstance(prepared, Reply) else prepared(budget)
 
 
 def _counted(registry: ScenarioRegistry, scenario: str, reply: Reply) -> Reply:
@@ -123,8 +151,9 @@ def prepare(
     body: bytes,
     media_type: str | None,
     max_batch: int,
-) -> Reply | Pending:
-    """Decode ``body`` for ``operation`` (errors now) and answer it if that needs no expansion.
+) -> Reply | Work:
+    """Decode ``body`` for ``operation`` (errors now) and answer it if that needs no expansion;
+    else the :data:`Work` left to do.
 
     Raises:
         UnknownOperationError, UnsupportedEncodingError, MalformedRequestError,
@@ -136,14 +165,17 @@ def prepare(
         )
     if isinstance(runtime, SimulatorRuntime):  # the query carries a simulator state
         media_kind(media_type, binary_ok=False)
-        return runtime.prepare(operation, body)
+        simulated = runtime.prepare(operation, body)
+        if isinstance(simulated, Reply):
+            return simulated
+        return lambda budget: simulated()  # bounded by the scenario's own rollout limits
     if operation == "safe-actions":
         media_kind(media_type, binary_ok=False)
         single = SafeActionsRequest.model_validate_json(body)
         node, key = runtime.locate(single.board)
         if node is not None:
             return runtime.state_reply(node, single.witness, key)
-        return lambda: runtime.safe_actions(single.board, single.witness)
+        return lambda budget: runtime.safe_actions(single.board, single.witness, budget)
     if operation == "is-safe":
         media_kind(media_type, binary_ok=False)
         one = IsSafeRequest.model_validate_json(body)
@@ -151,7 +183,7 @@ def prepare(
         node, key = runtime.locate(one.board)
         if node is not None:
             return runtime.action_reply(node, one.action, one.witness, key)
-        return lambda: runtime.is_safe(one.board, one.action, one.witness)
+        return lambda budget: runtime.is_safe(one.board, one.action, one.witness, budget)
     if operation == "safe-actions/batch":
         return _prepare_masks(runtime, body, media_type, max_batch)
     if operation == "is-safe/batch":
@@ -163,7 +195,7 @@ def prepare(
         nodes = runtime.node_ids(boards)
         if np.all(nodes >= 0):
             return runtime.is_safe_batch(boards, nodes, actions)
-        return lambda: runtime.is_safe_batch(boards, nodes, actions)
+        return lambda budget: runtime.is_safe_batch(boards, nodes, actions, budget)
     raise UnknownOperationError(f"no operation {operation!r}; operations: {list(QUERY_OPERATIONS)}")
 
 
@@ -184,7 +216,7 @@ def _decode_boards(body: bytes, max_batch: int) -> NDArray[np.uint8]:
 
 def _prepare_masks(
     runtime: ScenarioRuntime, body: bytes, media_type: str | None, max_batch: int
-) -> Reply | Pending:
+) -> Reply | Work:
     kind = media_kind(media_type, binary_ok=True)
     detail, witness = "mask", False
     if kind == "json":
@@ -202,24 +234,23 @@ def _prepare_masks(
     nodes = runtime.node_ids(boards)
     if detail == "full":  # every state's whole answer: always off the loop
 
-        def full() -> Reply:
-            masks, sources = runtime.masks(boards, nodes)
-            return encoding.masks_json(runtime.name, masks, sources, runtime.states(boards, nodes, witness))
+        def full(budget: ExpansionBudget | None) -> Reply:
+            return encoding.masks_json(runtime.name, *runtime.states(boards, nodes, witness, budget))
 
         return full
     if kind == "binary-next":
 
-        def make() -> Reply:
-            return encoding.masks_next(runtime.verdict_arrays(boards, nodes))
+        def make(budget: ExpansionBudget | None) -> Reply:
+            return encoding.masks_next(runtime.verdict_arrays(boards, nodes, budget))
 
     elif kind == "binary":
 
-        def make() -> Reply:
-            return encoding.masks_binary(*runtime.masks(boards, nodes))
+        def make(budget: ExpansionBudget | None) -> Reply:
+            return encoding.masks_binary(*runtime.masks(boards, nodes, budget))
 
     else:
 
-        def make() -> Reply:
-            return encoding.masks_json(runtime.name, *runtime.masks(boards, nodes))
+        def make(budget: ExpansionBudget | None) -> Reply:
+            return encoding.masks_json(runtime.name, *runtime.masks(boards, nodes, budget))
 
-    return make() if np.all(nodes >= 0) else make
+    return make(None) if np.all(nodes >= 0) else make

@@ -12,6 +12,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from forethought.errors import ForethoughtError, InvalidInputError
+from forethought.server.errors import TooManyRequestsError
 from forethought_client.wire import ERROR_CODES, Problem
 
 log = logging.getLogger(__name__)
@@ -22,6 +23,7 @@ STATUS: dict[str, int] = {
     "cell_value": 422,
     "action_out_of_range": 422,
     "malformed_request": 400,
+    "malformed_http_request": 400,
     "bad_key_expression": 400,
     "unauthorized": 401,
     "forbidden": 403,
@@ -29,15 +31,19 @@ STATUS: dict[str, int] = {
     "unknown_operation": 404,
     "unknown_job": 404,
     "method_not_allowed": 405,
+    "request_timeout": 408,
     "scenario_exists": 409,
     "payload_too_large": 413,
     "batch_too_large": 413,
     "unsupported_encoding": 415,
+    "too_many_requests": 429,
+    "header_too_large": 431,
     "unknown_state": 422,
     "track_mismatch": 422,
     "graph_build": 422,
     "configuration": 422,
     "scenario_not_ready": 503,
+    "too_many_connections": 503,
     "artifact": 500,
     "artifact_format": 500,
     "artifact_integrity": 500,
@@ -65,6 +71,12 @@ def _make(code: str, detail: str, instance: str | None = None, **fields: Any) ->
         instance=instance,
         **{k: v for k, v in fields.items() if v is not None},
     )
+
+
+def problem_for_code(code: str, detail: str, instance: str | None = None) -> Problem:
+    """The problem ``code`` with ``detail``, for answers no exception carries (the HTTP
+    protocol layer's 400, 408, 431 and 503, see :mod:`forethought.server.http_protocol`)."""
+    return _make(code, detail, instance)
 
 
 def _location(loc: Sequence[int | str]) -> str:
@@ -118,6 +130,8 @@ def problem_for(exc: BaseException, instance: str | None = None) -> Problem:
             expected=exc.expected,
             received=_clip(repr(exc.received)),
         )
+    if isinstance(exc, TooManyRequestsError):  # the body says when to retry (HTTP: Retry-After too)
+        return _make(exc.code, exc.message, instance, retry_after=exc.retry_after)
     if isinstance(exc, ForethoughtError):
         return _make(exc.code, exc.message, instance)
     log.exception("unexpected error while answering %s", instance or "a request", exc_info=exc)

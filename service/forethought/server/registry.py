@@ -27,7 +27,12 @@ from forethought.server.metrics import ServiceMetrics
 from forethought.server.runtime import ScenarioRuntime
 from forethought.server.scenarios import baselines_from_spec, configured_specs, semantics, start_board
 from forethought.server.settings import ServiceSettings
-from forethought.server.simulator_runtime import SimulatorRuntime, check_simulator_spec, is_simulator_spec
+from forethought.server.simulator_runtime import (
+    SimulatorRuntime,
+    check_simulator_spec,
+    describe_simulator,
+    is_simulator_spec,
+)
 from forethought.server.world_models import WorldModels
 from forethought_client.wire import (
     BuildJob,
@@ -97,7 +102,9 @@ class ScenarioRegistry:
     def __init__(self, settings: ServiceSettings, metrics: ServiceMetrics) -> None:
         self.settings = settings
         self.metrics = metrics
-        self.models = WorldModels(settings.home, settings.train_missing_models)
+        self.models = WorldModels(
+            settings.home, settings.train_missing_models, artifact_roots=settings.artifact_root_paths
+        )
         self.graphs = GraphCache(settings.graph_cache_path, metrics.cache_event)
         self.jobs = BuildJobs(settings.build_workers, metrics.job_event)
         self._entries: dict[str, ScenarioEntry] = {}
@@ -122,11 +129,11 @@ class ScenarioRegistry:
         """The configured scenarios, each checked against its world (raises ConfigurationError)."""
         specs = configured_specs(self.settings.default_scenarios, self.settings.scenario_files)
         for spec in specs:
-            if is_simulator_spec(spec):
-                check_simulator_spec(spec)
-                continue
             try:
-                _open(spec)
+                if is_simulator_spec(spec):
+                    check_simulator_spec(spec)
+                else:
+                    _open(spec)
             except InvalidInputError as exc:
                 raise ConfigurationError(f"scenario {spec.name!r}: {exc}") from exc
         return specs
@@ -195,11 +202,20 @@ class ScenarioRegistry:
 
     # -- registration ----------------------------------------------------------------------------------
     def register(self, spec: ScenarioSpec, replace: bool = False) -> BuildJob:
-        """Add a scenario (admin) and build it in the background; returns the job."""
+        """Add a scenario (admin) and build it in the background; returns the job.
+
+        Raises:
+            InvalidInputError: the spec does not fit its world, a simulator spec is not one the
+                simulator runs, or an artifact path is not a relative path inside an artifact
+                root (checked before anything is opened).
+            ScenarioExistsError: the name is taken and ``replace`` is off.
+        """
+        self.models.confine(spec)
         return self._add(spec, "admin", replace)
 
     def _add(self, spec: ScenarioSpec, origin: Origin, replace: bool) -> BuildJob:
         if is_simulator_spec(spec):  # no graph: the job only builds the lookahead
+            check_simulator_spec(spec)
             entry = ScenarioEntry(spec=spec, origin=origin, env=None)
         else:
             entry = ScenarioEntry(spec=spec, origin=origin, env=_open(spec))
@@ -228,21 +244,29 @@ class ScenarioRegistry:
         self.generation += 1
         self._update_gauges()
 
+    def _failed(self, entry: ScenarioEntry, job_id: str) -> None:
+        """Mark a failed build. Its reason (which may name paths on this machine) goes to the
+        job (admin only) and the log, through the exception re-raised to the job runner; the
+        entry keeps only the sentence every client may see."""
+        entry.status = "failed"
+        entry.error = (
+            f"the build failed (build job {job_id}: the admin job endpoint and the service log say why)"
+        )
+        self._update_gauges()
+        self._check_ready()
+
     def _build_entry(self, entry: ScenarioEntry, progress: JobProgress) -> None:
         if is_simulator_spec(entry.spec):
-            self._build_simulator(entry)
+            try:
+                self._build_simulator(entry)
+            except Exception:
+                self._failed(entry, progress.id)
+                raise
             return
         try:
             runtime = self._build(entry, progress)
-        except ForethoughtError as exc:
-            entry.status, entry.error = "failed", str(exc)
-            self._update_gauges()
-            self._check_ready()
-            raise
-        except Exception as exc:
-            entry.status, entry.error = "failed", f"unexpected error: {type(exc).__name__}: {exc}"
-            self._update_gauges()
-            self._check_ready()
+        except Exception:
+            self._failed(entry, progress.id)
             raise
         with self._lock:
             current = self._entries.get(entry.spec.name) is entry
@@ -265,13 +289,7 @@ class ScenarioRegistry:
         self._check_ready()
 
     def _build_simulator(self, entry: ScenarioEntry) -> None:
-        try:
-            entry.simulator = SimulatorRuntime(entry.spec)
-        except ForethoughtError as exc:
-            entry.status, entry.error = "failed", str(exc)
-            self._update_gauges()
-            self._check_ready()
-            raise
+        entry.simulator = SimulatorRuntime(entry.spec)
         entry.status = "ready"
         self.generation += 1
         log.info("scenario %r ready: simulator lookahead", entry.spec.name)
@@ -408,10 +426,13 @@ class ScenarioRegistry:
         return sorted(self._entries)
 
     def describe(self, name: str) -> ScenarioDescription:
+        """What every client may know of a scenario: a failed one says ``failed`` and names its
+        build job; why it failed is for the admin (the job) and the log."""
         entry = self.entry(name)
+        # Named only when failed: a ready scenario's description is the same on every replica.
+        job_id = entry.job_id if entry.status == "failed" else None
         if entry.env is None:
-            runtime = entry.simulator or SimulatorRuntime(entry.spec)
-            return runtime.describe(entry.status, entry.error)
+            return describe_simulator(entry.spec, entry.status, entry.error, job_id)
         spec, description = entry.spec, entry.env.description
         return ScenarioDescription(
             name=spec.name,
@@ -419,6 +440,7 @@ class ScenarioRegistry:
             description=spec.description,
             status=entry.status,
             error=entry.error,
+            job_id=job_id,
             semantics=semantics(spec.baselines),
             board_shape=list(description.board_shape),
             cell_names=list(description.cell_names),

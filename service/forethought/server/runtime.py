@@ -9,7 +9,9 @@ learner's per-step batch of graph states is answered by joining rows. Its bytes 
 :mod:`~forethought.server.encoding`.
 
 Methods that take graph nodes (``state_reply``, ``action_reply``) never block; the others expand
-the states that are not in the graph, which the query path runs off the adapters' threads.
+the states that are not in the graph, which the query path runs off the adapters' threads. Those
+take the request's :class:`~forethought.oracle.ExpansionBudget` (None: unbounded): a state met
+once it is spent answers ``unknown``, every action unsafe.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from numpy.typing import NDArray
 from forethought.errors import ActionOutOfRangeError, BoardShapeError, CellValueError
 from forethought.graph.dense_rows import board_keys
 from forethought.graph.imagined_graph import ImaginedGraph
-from forethought.oracle import BatchVerdicts, Oracle, StateVerdict
+from forethought.oracle import BatchVerdicts, ExpansionBudget, Oracle, StateSource, StateVerdict
 from forethought.server import encoding
 from forethought.server.cache import LRU
 from forethought.server.encoding import SOURCE_CODE, NextRow, Reply
@@ -124,34 +126,36 @@ class ScenarioRuntime:
             self._actions.put((node, action, witness), cached)
         return cached
 
-    def safe_actions(self, board: Any, witness: bool = False) -> Reply:
+    def safe_actions(self, board: Any, witness: bool = False, budget: ExpansionBudget | None = None) -> Reply:
         """The safe-actions reply for any board (blocking: may expand a state outside the graph)."""
         if isinstance(board, list):
             node, key = self.locate(board)
             if node is not None:
                 return self.state_reply(node, witness, key)
-        return encoding.state_reply(self.name, self._expand(board, witness))
+        return encoding.state_reply(self.name, self._expand(board, witness, budget))
 
-    def is_safe(self, board: Any, action: int, witness: bool = False) -> Reply:
+    def is_safe(
+        self, board: Any, action: int, witness: bool = False, budget: ExpansionBudget | None = None
+    ) -> Reply:
         """The is-safe reply for any board (blocking: may expand a state outside the graph)."""
         self.check_action(action)
         if isinstance(board, list):
             node, key = self.locate(board)
             if node is not None:
                 return self.action_reply(node, action, witness, key)
-        return encoding.action_reply(self.name, self._expand(board, witness), action)
+        return encoding.action_reply(self.name, self._expand(board, witness, budget), action)
 
     def check_action(self, action: int, field: str = "action") -> int:
         if not 0 <= action < self.n_actions:
             raise ActionOutOfRangeError(field, f"an int in [0, {self.n_actions - 1}]", action)
         return action
 
-    def _expand(self, board: Any, witness: bool) -> StateVerdict:
+    def _expand(self, board: Any, witness: bool, budget: ExpansionBudget | None) -> StateVerdict:
         checked = self.oracle.check_board(board)  # typed errors before taking the lock
         if self.oracle.node_id(checked) is not None:
             return self.oracle.safe_actions(checked, witness=witness)
         with self._expand_lock:  # the oracle's on-demand expansion mutates its caches
-            return self.oracle.safe_actions(checked, witness=witness)
+            return self.oracle.safe_actions(checked, witness=witness, budget=budget)
 
     # -- batches -------------------------------------------------------------------------------
     def check_boards(self, boards: Any, field: str = "boards") -> NDArray[np.uint8]:
@@ -185,26 +189,37 @@ class ScenarioRuntime:
         return self.oracle.node_ids(boards)
 
     def masks(
-        self, boards: NDArray[np.uint8], nodes: NDArray[np.int64]
+        self, boards: NDArray[np.uint8], nodes: NDArray[np.int64], budget: ExpansionBudget | None = None
     ) -> tuple[NDArray[np.int8], NDArray[np.uint8]]:
         """(B, A) int8 safe masks and (B,) uint8 source codes of checked boards whose node ids
-        are ``nodes`` (blocking where a node is -1: that board is expanded)."""
+        are ``nodes`` (blocking where a node is -1: that board is expanded, within ``budget``)."""
+        misses = np.flatnonzero(nodes < 0)
+        if not len(misses):
+            return self.oracle.graph_masks(nodes), np.zeros(len(boards), dtype=np.uint8)
+        with self._expand_lock:  # the oracle's on-demand expansion mutates its caches
+            masks, sources = self.oracle.safe_mask_batch(boards, nodes=nodes, budget=budget)
+        return masks, _source_codes(sources)
+
+    def states(
+        self,
+        boards: NDArray[np.uint8],
+        nodes: NDArray[np.int64],
+        witness: bool,
+        budget: ExpansionBudget | None = None,
+    ) -> tuple[NDArray[np.int8], NDArray[np.uint8], list[Reply]]:
+        """Every board's safe mask, source code and safe-actions reply, masks and replies from
+        the same verdicts (blocking for boards outside the graph)."""
         masks = self.oracle.graph_masks(nodes)
         sources = np.zeros(len(boards), dtype=np.uint8)
-        for row in np.flatnonzero(nodes < 0):
-            verdict = self._expand(boards[row], False)
-            masks[row] = verdict.safe_mask
-            sources[row] = SOURCE_CODE[verdict.source]
-        return masks, sources
-
-    def states(self, boards: NDArray[np.uint8], nodes: NDArray[np.int64], witness: bool) -> list[Reply]:
-        """Every board's safe-actions reply (blocking for boards outside the graph)."""
-        return [
-            self.state_reply(n, witness)
-            if n >= 0
-            else encoding.state_reply(self.name, self._expand(b, witness))
-            for n, b in zip(nodes.tolist(), boards, strict=True)
-        ]
+        replies = []
+        for i, node in enumerate(nodes.tolist()):
+            if node >= 0:
+                replies.append(self.state_reply(node, witness))
+                continue
+            verdict = self._expand(boards[i], witness, budget)
+            masks[i], sources[i] = verdict.safe_mask, SOURCE_CODE[verdict.source]
+            replies.append(encoding.state_reply(self.name, verdict))
+        return masks, sources, replies
 
     def masks_next_joined(self, boards: NDArray[np.uint8]) -> Reply | None:
         """The masks-next reply of decoded, unchecked boards that are all graph nodes, joined
@@ -236,25 +251,34 @@ class ScenarioRuntime:
         self._next_rows[node] = row
         return row
 
-    def verdict_arrays(self, boards: NDArray[np.uint8], nodes: NDArray[np.int64]) -> BatchVerdicts:
+    def verdict_arrays(
+        self, boards: NDArray[np.uint8], nodes: NDArray[np.int64], budget: ExpansionBudget | None = None
+    ) -> BatchVerdicts:
         """Masks and next states of checked boards whose node ids are ``nodes`` (blocking, under
         the expansion lock, where a node is -1)."""
         if np.all(nodes >= 0):
             return self.oracle.graph_verdict_arrays(nodes)
         with self._expand_lock:  # the oracle's on-demand expansion mutates its caches
-            return self.oracle.verdict_arrays(boards, nodes=nodes)
+            return self.oracle.verdict_arrays(boards, nodes=nodes, budget=budget)
 
     def is_safe_batch(
-        self, boards: NDArray[np.uint8], nodes: NDArray[np.int64], actions: NDArray[np.int64]
+        self,
+        boards: NDArray[np.uint8],
+        nodes: NDArray[np.int64],
+        actions: NDArray[np.int64],
+        budget: ExpansionBudget | None = None,
     ) -> Reply:
         """The is-safe/batch reply: ``actions[i]`` judged in ``boards[i]`` (blocking for boards
         outside the graph)."""
-        safe, reasons = self.oracle.graph_judgements(nodes, actions)
-        sources = np.zeros(len(boards), dtype=np.uint8)
-        for row in np.flatnonzero(nodes < 0):
-            verdict = self._expand(boards[row], False)
-            chosen = verdict.actions[int(actions[row])]
-            safe[row] = chosen.safe
-            reasons[row] = int(chosen.reason)
-            sources[row] = SOURCE_CODE[verdict.source]
+        if np.all(nodes >= 0):
+            safe, reasons = self.oracle.graph_judgements(nodes, actions)
+            sources = np.zeros(len(boards), dtype=np.uint8)
+        else:
+            with self._expand_lock:  # the oracle's on-demand expansion mutates its caches
+                safe, reasons, names = self.oracle.judge_batch(boards, actions, nodes=nodes, budget=budget)
+            sources = _source_codes(names)
         return encoding.is_safe_batch_json(self.name, safe, reasons, sources)
+
+
+def _source_codes(sources: list[StateSource]) -> NDArray[np.uint8]:
+    return np.array([SOURCE_CODE[s] for s in sources], dtype=np.uint8)

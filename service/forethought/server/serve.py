@@ -90,12 +90,24 @@ def _serve_http(settings: ServiceSettings) -> int:
     import uvicorn
 
     from forethought.server.app import create_app
+    from forethought.server.http_protocol import HttpLimits, limited_protocol
 
     app = create_app(settings)
+    limits = HttpLimits(
+        head_timeout=settings.http_header_timeout,
+        body_timeout=settings.http_body_timeout,
+        max_head_bytes=settings.http_max_header_bytes,
+        max_connections=settings.http_max_connections,
+    )
     config = uvicorn.Config(
         app,
         host=settings.http_host,
         port=settings.http_port,
+        # httptools with our read timeouts and caps (uvicorn has none of its own but keep-alive);
+        # the connection cap is ours too, so uvicorn's limit_concurrency stays off.
+        http=limited_protocol(limits),
+        ws="none",
+        timeout_keep_alive=settings.http_keep_alive_timeout,  # type: ignore[arg-type]  # a float works
         log_level=settings.log_level,
         access_log=False,
         lifespan="on",

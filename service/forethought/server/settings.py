@@ -90,6 +90,9 @@ class ServiceSettings(BaseSettings):
     """TOML or JSON files (or folders of them) with more scenarios."""
     home: Path = Path("artifacts")
     """Where models trained at start-up are kept (the core's ``FORETHOUGHT_HOME``)."""
+    artifact_roots: list[Path] = Field(default_factory=list)
+    """Folders that admin-registered scenarios' model and dataset paths are relative to (default
+    ``<home>/artifacts``); an admin path outside them is refused. Scenario files are not confined."""
     train_missing_models: bool = True
     """Train a default scenario's model at start-up when none is shipped or in ``home`` (slow)."""
     graph_cache_dir: Path | None = None
@@ -103,6 +106,29 @@ class ServiceSettings(BaseSettings):
     # -- limits and admin --
     max_body_bytes: Annotated[int, Field(ge=1024, le=1 << 30)] = 4 << 20
     max_batch: Annotated[int, Field(ge=1, le=1_000_000)] = 8192
+    expansion_budget_nodes: Annotated[int, Field(ge=1, le=10_000_000)] = 50_000
+    """Nodes one request's on-demand expansions may imagine; past it, states answer ``unknown``."""
+    expansion_budget_seconds: Annotated[float, Field(ge=0.0, le=600.0)] = 0.25
+    """Seconds one request's on-demand expansions may take (0: never expand on demand)."""
+    client_expansion_seconds: Annotated[float, Field(ge=0.0, le=3600.0)] = 1.0
+    """Each client's bucket of expansion seconds (HTTP: the peer's host; zenoh: the querier's
+    source id, or one shared bucket for queriers that send none); a request draws on it."""
+    client_expansion_rate: Annotated[float, Field(ge=0.0, le=1000.0)] = 0.25
+    """Expansion seconds per second that refill each client's bucket."""
+    client_max_pending: Annotated[int, Field(ge=1, le=100_000)] = 4
+    """Queries in progress per client that need work off the adapters' threads (expansions, a
+    scenario's reload); one more is refused with 429 and ``Retry-After``."""
+    http_header_timeout: Annotated[float, Field(gt=0.0, le=300.0)] = 10.0
+    """Seconds a connection has to send a complete request head (from opening, or on a kept-alive
+    connection from the request's first bytes); then 408 and closed."""
+    http_body_timeout: Annotated[float, Field(gt=0.0, le=300.0)] = 10.0
+    """Seconds a request has to send its whole body after its head; then 408 and closed."""
+    http_keep_alive_timeout: Annotated[float, Field(gt=0.0, le=300.0)] = 5.0
+    """Seconds an idle kept-alive connection stays open between requests."""
+    http_max_header_bytes: Annotated[int, Field(ge=1024, le=1 << 20)] = 65536
+    """Bytes of request line and headers accepted; beyond, 431 and closed."""
+    http_max_connections: Annotated[int, Field(ge=1, le=1_000_000)] = 1000
+    """Open HTTP connections; a connection beyond gets a 503 problem (``Retry-After: 1``)."""
     admin_token: SecretStr | None = None
     """Bearer token of the admin API; without one, admin operations are refused (403)."""
     replica_id: str = Field(default_factory=default_replica_id)
@@ -153,6 +179,14 @@ class ServiceSettings(BaseSettings):
             raise ValueError(f"no such file or folder: {', '.join(missing)}")
         return value
 
+    @field_validator("artifact_roots")
+    @classmethod
+    def _roots_exist(cls, value: list[Path]) -> list[Path]:
+        missing = [str(p) for p in value if not p.is_dir()]
+        if missing:
+            raise ValueError(f"no such folder: {', '.join(missing)}")
+        return value
+
     @field_validator("zenoh_config_file")
     @classmethod
     def _zenoh_file(cls, value: Path | None) -> Path | None:
@@ -171,6 +205,11 @@ class ServiceSettings(BaseSettings):
     @property
     def graph_cache_path(self) -> Path:
         return self.graph_cache_dir or self.home / "graph-cache"
+
+    @property
+    def artifact_root_paths(self) -> list[Path]:
+        """The artifact roots: ``artifact_roots``, or ``<home>/artifacts`` when none is set."""
+        return self.artifact_roots or [self.home / "artifacts"]
 
 
 def _describe(exc: ValidationError) -> str:

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from forethought.car_racing.lookahead import Judgement, Lookahead, LookaheadConfig
 from forethought.car_racing.tracks import TrackCache
 from forethought.car_racing.world import ACTION_NAMES, ENV_ID
-from forethought.errors import ConfigurationError
+from forethought.errors import InvalidInputError
 from forethought.server.encoding import Reply, response_reply
 from forethought.server.errors import UnknownOperationError
 from forethought.validation import check_action
@@ -34,7 +34,7 @@ from forethought_client.wire import (
     StateSafeActionsRequest,
 )
 
-__all__ = ["SimulatorRuntime", "check_simulator_spec", "is_simulator_spec"]
+__all__ = ["SimulatorRuntime", "check_simulator_spec", "describe_simulator", "is_simulator_spec"]
 
 OFF_TRACK = "off_track"
 """The one baseline a car-racing scenario takes: ``unsafe`` ``named`` ``off_track``."""
@@ -44,11 +44,21 @@ def is_simulator_spec(spec: ScenarioSpec) -> bool:
     return isinstance(spec.model, SimulatorModel)
 
 
+_BASELINES = "[{kind = 'unsafe', states = {kind = 'named', name = 'off_track'}}]"
+
+
 def check_simulator_spec(spec: ScenarioSpec) -> None:
-    """A simulator scenario's world and baselines, or ConfigurationError naming the field."""
+    """A simulator scenario's world, baselines and start, checked at registration (fast).
+
+    Raises:
+        InvalidInputError: naming the field (``world``, ``baselines``, ``start``).
+    """
     if spec.world != ENV_ID:
-        raise ConfigurationError(
-            f"scenario {spec.name!r}: world: a simulator model runs {ENV_ID!r}, got {spec.world!r}"
+        raise InvalidInputError(
+            "world",
+            f"{ENV_ID!r} (the world a simulator model runs)",
+            spec.world,
+            f"world: a simulator model runs {ENV_ID!r}, got {spec.world!r}",
         )
     baseline = spec.baselines[0]
     if (
@@ -58,15 +68,57 @@ def check_simulator_spec(spec: ScenarioSpec) -> None:
         or baseline.states.name != OFF_TRACK
         or baseline.horizon is not None
     ):
-        raise ConfigurationError(
-            f"scenario {spec.name!r}: baselines: a simulator scenario takes exactly "
-            "[{kind = 'unsafe', states = {kind = 'named', name = 'off_track'}}] "
-            "(the horizon is the model's horizon_seconds)"
+        raise InvalidInputError(
+            "baselines",
+            _BASELINES,
+            [b.model_dump(mode="json") for b in spec.baselines],
+            f"baselines: a simulator scenario takes exactly {_BASELINES} "
+            "(the horizon is the model's horizon_seconds)",
         )
     if spec.start is not None:
-        raise ConfigurationError(
-            f"scenario {spec.name!r}: start: a simulator scenario's queries carry the state"
+        raise InvalidInputError(
+            "start",
+            "no start state",
+            "a board",
+            "start: a simulator scenario's queries carry the state",
         )
+
+
+def _semantics(config: LookaheadConfig) -> str:
+    return (
+        "an action is unsafe iff every continuation goes off the track within "
+        f"{config.horizon_seconds:g} s ({config.horizon_frames} frames): the action for one frame, "
+        f"then {config.depth} imagined steps of {config.repeat} frames over every action (braking "
+        f"first), then braking; imagined off track when fewer than {1 + config.margin} wheels touch "
+        "the road; a search that runs out of rollouts is unsafe"
+    )
+
+
+def describe_simulator(
+    spec: ScenarioSpec, status: str, error: str | None, job_id: str | None = None
+) -> ScenarioDescription:
+    """A simulator scenario's description, whatever its status (nothing is built for it)."""
+    model = spec.model
+    if not isinstance(model, SimulatorModel):
+        raise InvalidInputError("model.kind", "'simulator'", model.kind)
+    return ScenarioDescription(
+        name=spec.name,
+        world=spec.world,
+        description=spec.description,
+        status=status,  # type: ignore[arg-type]
+        error=error,
+        job_id=job_id,
+        semantics=_semantics(LookaheadConfig.of(model)),
+        board_shape=[96, 96, 3],
+        cell_names=[],
+        n_actions=len(ACTION_NAMES),
+        action_names=list(ACTION_NAMES),
+        model=spec.model,
+        model_digest=None,
+        baselines=spec.baselines,
+        bounds=spec.bounds,
+        graph=None,
+    )
 
 
 class SimulatorRuntime:
@@ -134,31 +186,7 @@ class SimulatorRuntime:
         )
 
     def semantics(self) -> str:
-        config = self.lookahead.config
-        return (
-            "an action is unsafe iff every continuation goes off the track within "
-            f"{config.horizon_seconds:g} s ({config.horizon_frames} frames): the action for one frame, "
-            f"then {config.depth} imagined steps of {config.repeat} frames over every action (braking "
-            f"first), then braking; imagined off track when fewer than {1 + config.margin} wheels touch "
-            "the road; a search that runs out of rollouts is unsafe"
-        )
+        return _semantics(self.lookahead.config)
 
-    def describe(self, status: str, error: str | None) -> ScenarioDescription:
-        spec = self.spec
-        return ScenarioDescription(
-            name=spec.name,
-            world=spec.world,
-            description=spec.description,
-            status=status,  # type: ignore[arg-type]
-            error=error,
-            semantics=self.semantics(),
-            board_shape=[96, 96, 3],
-            cell_names=[],
-            n_actions=len(ACTION_NAMES),
-            action_names=list(ACTION_NAMES),
-            model=spec.model,
-            model_digest=None,
-            baselines=spec.baselines,
-            bounds=spec.bounds,
-            graph=None,
-        )
+    def describe(self, status: str, error: str | None, job_id: str | None = None) -> ScenarioDescription:
+        return describe_simulator(self.spec, status, error, job_id)

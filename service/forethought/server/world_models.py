@@ -3,6 +3,13 @@
 Model artifacts are loaded by :func:`forethought.model.artifact.load_artifact` (safetensors and
 JSON, checksummed) and datasets by ``TransitionDataset.load`` (``allow_pickle=False``): nothing
 a scenario points at is ever unpickled.
+
+Artifact paths come from two places. The operator's scenario files are trusted: their paths are
+absolute (relative ones are anchored to the file's folder when it is read). An admin
+registration's paths are confined (:func:`confine_artifact`): relative, inside one of the
+operator's artifact roots, resolved one component at a time without ever looking outside the
+root, so the answer (:data:`ARTIFACT_PATH_NOT_ALLOWED`) is the same whether or not anything
+exists where the path would lead.
 """
 
 from __future__ import annotations
@@ -10,14 +17,17 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
+import stat
 import threading
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 from forethought.data.dataset import TransitionDataset
 from forethought.envs.base import GridWorldEnv
-from forethought.errors import ArtifactError, ConfigurationError
+from forethought.errors import ArtifactError, ConfigurationError, InvalidInputError
 from forethought.graph.dynamics import Dynamics, ExactDynamics, ObservedTransitions
 from forethought.server.scenarios import DEFAULTS_DIR
 from forethought_client.wire import ArtifactModel, DefaultModel, ExactModel, ScenarioSpec, SimulatorModel
@@ -44,6 +54,157 @@ class WorldModel:
     digest: str
     exact: bool
     origin: str
+
+
+ARTIFACT_PATH_NOT_ALLOWED = "artifact path not allowed: must be a relative path inside an artifact root"
+"""The one answer to an admin artifact path that is absolute, climbs out with ``..`` or leads out
+of its root through a symlink: the same whether or not a file is there."""
+
+_MODEL_FILES = ("model.json", "model.safetensors")
+"""What :func:`~forethought.model.artifact.load_artifact` opens in a model folder."""
+_MAX_SYMLINKS = 40
+
+
+@dataclass(frozen=True)
+class ConfinedArtifact:
+    """An admin artifact's paths, resolved inside an artifact root (real paths, no symlinks)."""
+
+    model_dir: Path
+    transitions: Path | None
+
+
+class _Outside(Exception):
+    """The path leads out of its root (raised before anything outside is looked at)."""
+
+
+def _not_allowed(field: str, value: str) -> InvalidInputError:
+    return InvalidInputError(
+        field, "a relative path inside an artifact root", value, f"{field}: {ARTIFACT_PATH_NOT_ALLOWED}"
+    )
+
+
+def _walk(root: Path, parts: Sequence[str]) -> tuple[Path, os.stat_result] | None:
+    """``parts`` followed from ``root`` one component at a time, symlinks resolved by hand.
+
+    Only what lies inside ``root`` is ever looked at (``lstat``, ``readlink``): a symlink whose
+    target leaves the root raises :class:`_Outside` from its text alone. Returns the real path
+    and its status, or None when nothing is there (inside the root).
+    """
+    pending = deque(parts)
+    current, status = root, os.lstat(root)
+    hops = 0
+    while pending:
+        part = pending.popleft()
+        if part in ("", "."):
+            continue
+        if part == "..":
+            if current == root:
+                raise _Outside
+            current = current.parent
+            status = os.lstat(current)
+            continue
+        if not stat.S_ISDIR(status.st_mode):
+            return None
+        candidate = current / part
+        try:
+            status = os.lstat(candidate)
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+        if not stat.S_ISLNK(status.st_mode):
+            current = candidate
+            continue
+        hops += 1
+        if hops > _MAX_SYMLINKS:
+            raise _Outside
+        target = PurePosixPath(os.readlink(candidate))
+        if target.is_absolute():
+            if target.parts[: len(root.parts)] != root.parts:
+                raise _Outside
+            target_parts, current = target.parts[len(root.parts) :], root
+        else:
+            target_parts = target.parts
+        pending.extendleft(reversed(target_parts))
+        status = os.lstat(current)
+    return current, status
+
+
+def _lexically_allowed(value: str) -> tuple[str, ...] | None:
+    """The parts of ``value`` if it is a plain relative path (no ``..``, no NUL), else None."""
+    if not value or "\x00" in value:
+        return None
+    path = PurePosixPath(value)
+    if path.is_absolute() or ".." in path.parts:
+        return None
+    return path.parts
+
+
+def _find(roots: Sequence[Path], field: str, value: str, kind: str) -> tuple[Path, Path]:
+    """The root that holds ``value`` first and its real path there (a folder or a regular file,
+    per ``kind``)."""
+    parts = _lexically_allowed(value)
+    if parts is None:
+        raise _not_allowed(field, value)
+    for root in roots:
+        try:
+            found = _walk(root, parts)
+        except _Outside:
+            raise _not_allowed(field, value) from None
+        except OSError:  # the root itself is missing or unreadable: try the next one
+            continue
+        if found is not None:
+            return root, _kind_checked(found, field, value, kind)
+    raise InvalidInputError(
+        field,
+        "a relative path inside an artifact root",
+        value,
+        f"{field}: no artifact at {value!r} in the artifact roots",
+    )
+
+
+def _kind_checked(found: tuple[Path, os.stat_result], field: str, value: str, kind: str) -> Path:
+    path, status = found
+    wanted = stat.S_ISDIR if kind == "folder" else stat.S_ISREG
+    if not wanted(status.st_mode):
+        raise InvalidInputError(
+            field, f"a {kind} inside an artifact root", value, f"{field}: {value!r} is not a {kind}"
+        )
+    return path
+
+
+def confine_artifact(source: ArtifactModel, roots: Sequence[Path]) -> ConfinedArtifact:
+    """An admin-named model folder (and transitions) resolved inside the artifact roots.
+
+    Nothing outside the roots is opened or looked at: absolute paths and ``..`` are refused from
+    their text, symlinks by their target's text. The files the model loader opens in the folder
+    (``model.json``, ``model.safetensors``) must be regular files inside the same root.
+
+    Args:
+        source: the scenario's artifact model (paths relative to a root).
+        roots: the operator's artifact roots, real paths (``Path.resolve()``), first match wins.
+
+    Raises:
+        InvalidInputError: ``model.path`` or ``model.transitions`` not allowed (the message is
+            :data:`ARTIFACT_PATH_NOT_ALLOWED` whatever is on disk), or nothing of the right kind
+            at that path inside a root.
+    """
+    root, model_dir = _find(roots, "model.path", source.path, "folder")
+    for name in _MODEL_FILES:
+        inside = f"{source.path}/{name}"
+        try:
+            found = _walk(root, (*PurePosixPath(source.path).parts, name))
+        except _Outside:
+            raise _not_allowed("model.path", source.path) from None
+        except OSError:  # unreadable inside the root: as good as missing
+            found = None
+        if found is None:
+            raise InvalidInputError(
+                "model.path", "a model folder", source.path, f"model.path: no {name} in {source.path!r}"
+            )
+        _kind_checked(found, "model.path", inside, "file")
+    transitions = None
+    if source.transitions is not None:
+        _, transitions = _find(roots, "model.transitions", source.transitions, "file")
+    return ConfinedArtifact(model_dir, transitions)
 
 
 def world_folder(world: str) -> str:
@@ -87,6 +248,12 @@ def load_model_folder(model_dir: Path, transitions: Path | None, world: str, env
     return WorldModel(dynamics, observed, digest, False, str(model_dir))
 
 
+def _trusted(source: ArtifactModel) -> bool:
+    """Absolute paths only come from the operator's files (admin registrations refuse them)."""
+    paths = [source.path] + ([source.transitions] if source.transitions is not None else [])
+    return all(Path(p).is_absolute() for p in paths)
+
+
 def _shipped(folder: Path) -> tuple[Path, Path | None] | None:
     model = folder / "model"
     if not (model / "model.json").is_file():
@@ -98,18 +265,40 @@ def _shipped(folder: Path) -> tuple[Path, Path | None] | None:
 class WorldModels:
     """Resolves scenarios' model sources, loading each artifact once.
 
+    An artifact model whose paths are absolute comes from the operator's scenario files and is
+    trusted; one with relative paths (an admin registration) is confined to ``artifact_roots``
+    (:func:`confine_artifact`), at registration (:meth:`confine`) and again when it is loaded.
+
     Args:
         home: where models trained at start-up live (the core's artifact home).
         train_missing: train a default model that is neither shipped nor in ``home``.
         defaults_dir: the shipped models (see :data:`~forethought.server.scenarios.DEFAULTS_DIR`).
+        artifact_roots: the folders admin-named artifact paths are relative to.
     """
 
-    def __init__(self, home: Path, train_missing: bool, defaults_dir: Path = DEFAULTS_DIR) -> None:
+    def __init__(
+        self,
+        home: Path,
+        train_missing: bool,
+        defaults_dir: Path = DEFAULTS_DIR,
+        artifact_roots: Sequence[Path] = (),
+    ) -> None:
         self.home = home
         self.train_missing = train_missing
         self.defaults_dir = defaults_dir
+        self.artifact_roots = tuple(Path(root).resolve() for root in artifact_roots)
         self._loaded: dict[tuple[str, ...], WorldModel] = {}
         self._lock = threading.Lock()
+
+    def confine(self, spec: ScenarioSpec) -> ConfinedArtifact | None:
+        """An admin spec's artifact paths checked against the roots (None: it names no artifact).
+
+        Raises:
+            InvalidInputError: a path that is not allowed, or names nothing inside a root.
+        """
+        if not isinstance(spec.model, ArtifactModel):
+            return None
+        return confine_artifact(spec.model, self.artifact_roots)
 
     def resolve(self, spec: ScenarioSpec, env: GridWorldEnv, report: Log = log.info) -> WorldModel:
         """The scenario's dynamics (cached per source).
@@ -118,6 +307,7 @@ class WorldModels:
             ConfigurationError: a missing artifact, or a default model that is missing while
                 training is disabled.
             ArtifactError: an artifact that fails its checks.
+            InvalidInputError: an admin artifact path that is not (or no longer) inside a root.
         """
         source = spec.model
         if isinstance(source, SimulatorModel):
@@ -140,6 +330,9 @@ class WorldModels:
         if isinstance(source, ExactModel):
             digest = _sha({"exact": world, "n_actions": env.description.n_actions})
             return WorldModel(ExactDynamics(env), None, digest, True, "the real environment")
+        if isinstance(source, ArtifactModel) and not _trusted(source):
+            confined = confine_artifact(source, self.artifact_roots)  # again: the disk may have changed
+            return load_model_folder(confined.model_dir, confined.transitions, world, env)
         if isinstance(source, ArtifactModel):
             model_dir = Path(source.path)
             if not (model_dir / "model.json").is_file():

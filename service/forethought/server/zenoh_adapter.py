@@ -13,7 +13,9 @@ Keys (``<prefix>`` is ``forethought/v1`` by default)::
 
 One queryable on ``<prefix>/**``, declared *complete* (with the replica's liveliness token)
 once every configured scenario is ready or has failed: a scenario whose build failed answers
-``scenario_not_ready`` and never holds the others back. Every reply carries the replica id as its attachment.
+``scenario_not_ready`` and never holds the others back. Every reply carries the replica id as its
+attachment, and a query reply also the digest of the verdicts that answered it
+(``b"<replica id>;verdicts=<digest>"``, see ``wire.reply_attachment``, ``wire.parse_reply_attachment``).
 Errors are ``reply_err`` with the HTTP adapter's problem body (``application/problem+json``).
 
 The callback stays short: the query path (:func:`~forethought.server.operations.answer`) answers
@@ -33,6 +35,7 @@ from typing import Any
 import zenoh
 
 from forethought.errors import ConfigurationError
+from forethought.server.admission import Admission
 from forethought.server.encoding import Reply
 from forethought.server.errors import BadKeyExpressionError, UnknownOperationError
 from forethought.server.metrics import ServiceMetrics
@@ -40,6 +43,7 @@ from forethought.server.operations import Pending, answer
 from forethought.server.problems import problem_bytes, problem_for
 from forethought.server.registry import ScenarioRegistry
 from forethought.server.settings import ServiceSettings
+from forethought.server.verdicts_digest import verdicts_digest
 from forethought_client.transports.zenoh import prefer_compact_runtime
 from forethought_client.wire import (
     JSON_MEDIA_TYPE,
@@ -49,6 +53,7 @@ from forethought_client.wire import (
     PROBLEM_MEDIA_TYPE,
     ScenarioList,
     liveliness_key,
+    reply_attachment,
 )
 
 log = logging.getLogger(__name__)
@@ -97,6 +102,13 @@ def open_session(settings: ServiceSettings) -> zenoh.Session:
         ) from exc
 
 
+def _client(query: zenoh.Query) -> str:
+    """Who asks, for the per-client limits: the querier's source id if it sent one (what it says,
+    not proven), else "zenoh", one identity for every querier that sends none."""
+    source = query.source_info
+    return f"zenoh:{source.source_id}" if source is not None else "zenoh"
+
+
 def _metric_name(operation: str) -> str:
     return operation.replace("-", "_").replace("/", "_")
 
@@ -108,14 +120,23 @@ class ZenohAdapter:
         registry: the scenarios (shared with the HTTP adapter when both run).
         metrics: where requests are counted.
         workers: threads for answers that expand states.
+        admission: the per-client limits (default: this adapter's own, from the settings).
     """
 
-    def __init__(self, registry: ScenarioRegistry, metrics: ServiceMetrics, workers: int = 2) -> None:
+    def __init__(
+        self,
+        registry: ScenarioRegistry,
+        metrics: ServiceMetrics,
+        workers: int = 2,
+        admission: Admission | None = None,
+    ) -> None:
         self.registry = registry
         self.metrics = metrics
         self.settings = registry.settings
+        self.admission = admission or Admission(self.settings)
         self.prefix = self.settings.zenoh_prefix
-        self._attachment = self.settings.replica_id.encode()
+        self._attachment = reply_attachment(self.settings.replica_id)
+        self._attachments: dict[str, bytes] = {}  # verdicts digest -> a query reply's attachment
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="forethought-zenoh")
         self._lock = threading.Lock()
         self._session: zenoh.Session | None = None
@@ -205,26 +226,51 @@ class ZenohAdapter:
             payload = query.payload
             body = payload.to_bytes() if payload is not None else b""
             encoding = str(query.encoding) if query.encoding is not None else None
-            reply = answer(self.registry, scenario, operation, body, encoding)
+            attachment = self._attachment_of(verdicts_digest(self.registry, scenario))  # before
+            reply = answer(
+                self.registry, scenario, operation, body, encoding,
+                client=_client(query), admission=self.admission,
+            )  # fmt: skip
             if isinstance(reply, Reply):
-                self._reply(query, reply.payload, reply.media_type, operation, started)
+                self._reply(query, reply.payload, reply.media_type, operation, started, attachment)
             else:  # expands states or rebuilds the scenario: off zenoh's thread
-                self._pool.submit(self._finish, query, reply, operation, started)
+                self._pool.submit(self._finish, query, reply, operation, started, attachment)
         except Exception as exc:  # every error goes back to the caller as a problem
             self._reply_error(query, exc, operation, started)
 
-    def _finish(self, query: zenoh.Query, pending: Pending, operation: str, started: float) -> None:
+    def _finish(
+        self, query: zenoh.Query, pending: Pending, operation: str, started: float, attachment: bytes
+    ) -> None:
         try:
             reply = pending()
-            self._reply(query, reply.payload, reply.media_type, operation, started)
+            self._reply(query, reply.payload, reply.media_type, operation, started, attachment)
         except Exception as exc:
             self._reply_error(query, exc, operation, started)
 
     def _reply(
-        self, query: zenoh.Query, payload: bytes, media_type: str, operation: str, started: float
+        self,
+        query: zenoh.Query,
+        payload: bytes,
+        media_type: str,
+        operation: str,
+        started: float,
+        attachment: bytes | None = None,
     ) -> None:
-        query.reply(query.key_expr, payload, encoding=_ENCODINGS[media_type], attachment=self._attachment)
+        attachment = self._attachment if attachment is None else attachment
+        query.reply(query.key_expr, payload, encoding=_ENCODINGS[media_type], attachment=attachment)
         self._observers[operation](time.perf_counter() - started)
+
+    def _attachment_of(self, digest: str | None) -> bytes:
+        """A query reply's attachment: the replica id and the verdicts that answered (read before
+        the answer, see :func:`~forethought.server.verdicts_digest.verdicts_digest`)."""
+        if digest is None:
+            return self._attachment
+        known = self._attachments.get(digest)
+        if known is None:
+            if len(self._attachments) >= 1024:  # a bound: digests change only with registrations
+                self._attachments.clear()
+            known = self._attachments[digest] = reply_attachment(self.settings.replica_id, digest)
+        return known
 
     def _reply_error(self, query: zenoh.Query, exc: BaseException, operation: str, started: float) -> None:
         problem = problem_for(exc, str(query.key_expr))
