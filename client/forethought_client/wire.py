@@ -649,6 +649,9 @@ class Problem(WireModel):
     expected: str | None = None
     received: str | None = None
     instance: str | None = None
+    request_id: str | None = Field(
+        default=None, description="The request's id, as in the service's log (and X-Request-Id over HTTP)."
+    )
 
 
 for _model in (AnyOfSpec, AllOfSpec, NotSpec, BaselineSpec, ScenarioSpec, ScenarioDescription):

@@ -220,7 +220,7 @@ def _check_refusals(client: httpx.Client | TestClient, layout: Layout) -> None:
             assert problem["code"] == "invalid_input" and problem["field"] == field, problem
             assert problem["detail"] == f"{field}: {ARTIFACT_PATH_NOT_ALLOWED}", problem
             assert problem["received"] == repr(value)
-            bodies.append({k: v for k, v in problem.items() if k != "received"})
+            bodies.append({k: v for k, v in problem.items() if k not in ("received", "request_id")})
         assert bodies[0] == bodies[1], f"{field}: {there!r} and {nothing!r} are told apart"
     listing = client.get("/v1/scenarios").json()["scenarios"]
     assert [s["name"] for s in listing] == ["sokoban-0"], "a refused registration is not listed"

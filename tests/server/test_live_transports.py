@@ -232,7 +232,10 @@ def test_bad_queries_get_reply_err_with_the_http_problem(
         )
         from_http = wire.Problem.model_validate_json(over_http.content)
         assert over_http.status_code == problem.status
-        assert from_http.model_dump(exclude={"instance"}) == problem.model_dump(exclude={"instance"})
+        # The same problem but for where it was asked and the request's own id.
+        assert from_http.request_id and problem.request_id and from_http.request_id != problem.request_id
+        per_request = {"instance", "request_id"}
+        assert from_http.model_dump(exclude=per_request) == problem.model_dump(exclude=per_request)
     good = ask(
         session,
         "forethought/v1/sokoban-0/safe-actions",

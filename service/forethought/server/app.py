@@ -23,6 +23,7 @@ OpenAPI document is generated from the wire models (:func:`openapi_document`).
 from __future__ import annotations
 
 import logging
+import re
 import secrets
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, MutableMapping
@@ -37,6 +38,7 @@ from pydantic import ValidationError
 from pydantic.json_schema import models_json_schema
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from forethought import __version__
 from forethought.errors import ForethoughtError
@@ -48,9 +50,10 @@ from forethought.server.errors import (
     TooManyRequestsError,
     UnauthorizedError,
 )
+from forethought.server.logs import new_request_id, request_event
 from forethought.server.metrics import CONTENT_TYPE, ServiceMetrics
 from forethought.server.operations import answer, media_kind
-from forethought.server.problems import problem_bytes, problem_for, problem_from_validation
+from forethought.server.problems import problem_bytes, problem_for, problem_for_code, problem_from_validation
 from forethought.server.registry import ScenarioRegistry
 from forethought.server.settings import ServiceSettings, get_settings
 from forethought.server.verdicts_digest import verdicts_digest
@@ -78,6 +81,26 @@ Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 _OUTCOME = "forethought.outcome"  # scope key: a one-item list the error handlers write the code into
+_REQUEST_ID = "forethought.request_id"  # scope key: the request's id, once something asked for it
+_REQUEST_ID_HEADER = b"x-request-id"
+_GIVEN_ID = re.compile(rb"^[A-Za-z0-9._:-]{1,64}$")
+
+
+def request_id_of(scope: Scope) -> str:
+    """The request's id: the client's ``X-Request-Id`` if it is a plain token of at most 64
+    characters, else a new one; the same for the whole request (kept in its scope)."""
+    known = scope.get(_REQUEST_ID)
+    if known is None:
+        for name, value in scope.get("headers", ()):
+            if name == _REQUEST_ID_HEADER and _GIVEN_ID.match(value):
+                known = value.decode()
+                break
+        else:
+            known = new_request_id()
+        scope[_REQUEST_ID] = known
+    return str(known)
+
+
 _DIGEST_HEADER = wire.VERDICTS_DIGEST_HEADER.lower().encode()
 
 
@@ -132,14 +155,17 @@ async def require_admin(
 class ServiceMiddleware:
     """Caps request bodies and records each request's count and latency (pure ASGI: cheap)."""
 
-    def __init__(self, app: ASGIApp, max_body_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_body_bytes: int, log_requests: bool = False) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.log_requests = log_requests
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        if self.log_requests:
+            send = _logged(scope, send)
         started = time.perf_counter()
         outcome = ["ok"]
         scope[_OUTCOME] = outcome
@@ -148,7 +174,7 @@ class ServiceMiddleware:
             if name == b"content-length":
                 if not value.isdigit() or int(value) > limit:
                     await _send_problem(
-                        send, PayloadTooLargeError(f"the body is over the limit of {limit} bytes")
+                        scope, send, PayloadTooLargeError(f"the body is over the limit of {limit} bytes")
                     )
                     self._observe(scope, "payload_too_large", started)
                     return
@@ -174,19 +200,48 @@ class ServiceMiddleware:
         finally:
             self._observe(scope, outcome[0], started)
 
-    @staticmethod
-    def _observe(scope: Scope, code: str, started: float) -> None:
+    def _observe(self, scope: Scope, code: str, started: float) -> None:
         app = scope.get("app")
-        metrics: ServiceMetrics | None = getattr(getattr(app, "state", None), "metrics", None)
-        if metrics is None:
-            return
         route = scope.get("route")
         operation = getattr(route, "name", None) or "unmatched"
-        metrics.observe("http", operation, code, time.perf_counter() - started)
+        if self.log_requests:
+            scenario = scope.get("path_params", {}).get("scenario")
+            status = scope.get(_STATUS, 0)
+            request_event(
+                request_id_of(scope),
+                "http",
+                operation,
+                scenario,
+                status,
+                started,
+                None if code == "ok" else code,
+            )
+        metrics: ServiceMetrics | None = getattr(getattr(app, "state", None), "metrics", None)
+        if metrics is not None:
+            metrics.observe("http", operation, code, time.perf_counter() - started)
 
 
-async def _send_problem(send: Send, exc: ForethoughtError) -> None:
-    problem = problem_for(exc)
+_STATUS = "forethought.status"  # scope key: the status sent (kept when requests are logged)
+
+
+def _logged(scope: Scope, send: Send) -> Send:
+    """``send`` that notes the response's status and names the request id in its headers."""
+
+    async def logged_send(message: Message) -> None:
+        if message["type"] == "http.response.start":
+            scope[_STATUS] = message["status"]
+            headers = list(message.get("headers", ()))
+            if not any(name == _REQUEST_ID_HEADER for name, _ in headers):
+                headers.append((_REQUEST_ID_HEADER, request_id_of(scope).encode()))
+            message = {**message, "headers": headers}
+        await send(message)
+
+    return logged_send
+
+
+async def _send_problem(scope: Scope, send: Send, exc: ForethoughtError) -> None:
+    request_id = request_id_of(scope)
+    problem = problem_for(exc, request_id=request_id)
     body = problem_bytes(problem)
     await send(
         {
@@ -195,6 +250,7 @@ async def _send_problem(send: Send, exc: ForethoughtError) -> None:
             "headers": [
                 (b"content-type", PROBLEM_MEDIA_TYPE.encode()),
                 (b"content-length", str(len(body)).encode()),
+                (_REQUEST_ID_HEADER, request_id.encode()),
             ],
         }
     )
@@ -208,7 +264,9 @@ def problem_response(
     outcome = request.scope.get(_OUTCOME)
     if outcome is not None:
         outcome[0] = problem.code
+    problem.request_id = request_id_of(request.scope)
     extra = dict(headers or {})
+    extra["X-Request-Id"] = problem.request_id
     if problem.status == 401:
         extra["WWW-Authenticate"] = "Bearer"
     return Response(
@@ -219,7 +277,8 @@ def problem_response(
 def _install_error_handlers(app: FastAPI) -> None:
     async def on_ours(request: Request, exc: Exception) -> Response:
         headers = {"Retry-After": str(exc.retry_after)} if isinstance(exc, TooManyRequestsError) else None
-        return problem_response(problem_for(exc, request.url.path), request, headers)
+        problem = problem_for(exc, request.url.path, request_id_of(request.scope))
+        return problem_response(problem, request, headers)
 
     async def on_request_validation(request: Request, exc: Exception) -> Response:
         errors = exc.errors() if isinstance(exc, RequestValidationError) else []
@@ -241,6 +300,12 @@ def _install_error_handlers(app: FastAPI) -> None:
         headers = exc.headers if isinstance(exc, StarletteHTTPException) else None
         return problem_response(problem, request, headers)
 
+    async def on_disconnect(request: Request, exc: Exception) -> Response:
+        # The client went away (or the server's body timeout cut it off): no traceback to log.
+        log.debug("client went away before its request was read: %s", request.url.path)
+        return problem_response(problem_for_code("request_timeout", "the request's body never came"), request)
+
+    app.add_exception_handler(ClientDisconnect, on_disconnect)
     app.add_exception_handler(ForethoughtError, on_ours)
     app.add_exception_handler(ValidationError, on_ours)
     app.add_exception_handler(RequestValidationError, on_request_validation)
@@ -636,7 +701,9 @@ def create_app(settings: ServiceSettings | None = None, *, serve_zenoh: bool | N
     app.include_router(router)
 
     app.include_router(admin)
-    app.add_middleware(ServiceMiddleware, max_body_bytes=resolved.max_body_bytes)
+    app.add_middleware(
+        ServiceMiddleware, max_body_bytes=resolved.max_body_bytes, log_requests=resolved.log_requests
+    )
     _install_error_handlers(app)
     app.openapi = lambda: openapi_document(app)  # type: ignore[method-assign]
     return app

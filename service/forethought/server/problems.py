@@ -113,12 +113,19 @@ def problem_from_validation(errors: Sequence[Any], instance: str | None = None) 
     )
 
 
-def problem_for(exc: BaseException, instance: str | None = None) -> Problem:
-    """The problem body for any exception an adapter caught.
+def problem_for(exc: BaseException, instance: str | None = None, request_id: str | None = None) -> Problem:
+    """The problem body for any exception an adapter caught, carrying ``request_id``.
 
     Our errors keep their code, message and (for invalid input) field, expected and received;
-    an unexpected exception becomes ``internal`` (500) without its text, and is logged.
+    an unexpected exception becomes ``internal`` (500) without its text, and is logged with the
+    request id (the caller can find the log line by the id in the body).
     """
+    problem = _problem_for(exc, instance, request_id)
+    problem.request_id = request_id
+    return problem
+
+
+def _problem_for(exc: BaseException, instance: str | None, request_id: str | None) -> Problem:
     if isinstance(exc, ValidationError):
         return problem_from_validation(exc.errors(include_url=False), instance)
     if isinstance(exc, InvalidInputError):
@@ -134,7 +141,13 @@ def problem_for(exc: BaseException, instance: str | None = None) -> Problem:
         return _make(exc.code, exc.message, instance, retry_after=exc.retry_after)
     if isinstance(exc, ForethoughtError):
         return _make(exc.code, exc.message, instance)
-    log.exception("unexpected error while answering %s", instance or "a request", exc_info=exc)
+    log.error(
+        "unexpected error while answering %s (request %s)",
+        instance or "a request",
+        request_id or "-",
+        exc_info=exc,
+        extra={"request_id": request_id},
+    )
     return _make("internal", "an unexpected error occurred; it was logged", instance)
 
 

@@ -64,11 +64,9 @@ def settings_from_args(args: argparse.Namespace) -> ServiceSettings:
 
 
 def configure_logging(settings: ServiceSettings) -> None:
-    logging.basicConfig(
-        level=settings.log_level.upper(),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
+    from forethought.server.logs import configure
+
+    configure(settings.log_level, settings.log_format)
 
 
 def serve(settings: ServiceSettings) -> int:
@@ -109,6 +107,7 @@ def _serve_http(settings: ServiceSettings) -> int:
         ws="none",
         timeout_keep_alive=settings.http_keep_alive_timeout,  # type: ignore[arg-type]  # a float works
         log_level=settings.log_level,
+        log_config=None,  # uvicorn's records go through our handler (text or JSON lines)
         access_log=False,
         lifespan="on",
         timeout_graceful_shutdown=10,

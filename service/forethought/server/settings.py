@@ -133,6 +133,11 @@ class ServiceSettings(BaseSettings):
     """Bearer token of the admin API; without one, admin operations are refused (403)."""
     replica_id: str = Field(default_factory=default_replica_id)
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    log_format: Literal["text", "json"] = "text"
+    """text: one human line per record; json: one JSON object per line (a traceback is a field)."""
+    log_requests: bool = False
+    """Log one event per answered request (request id, transport, operation, scenario, status,
+    duration): at info level on the ``forethought.requests`` logger."""
 
     @classmethod
     def settings_customise_sources(

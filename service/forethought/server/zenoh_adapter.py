@@ -38,6 +38,7 @@ from forethought.errors import ConfigurationError
 from forethought.server.admission import Admission
 from forethought.server.encoding import Reply
 from forethought.server.errors import BadKeyExpressionError, UnknownOperationError
+from forethought.server.logs import new_request_id, request_event
 from forethought.server.metrics import ServiceMetrics
 from forethought.server.operations import Pending, answer
 from forethought.server.problems import problem_bytes, problem_for
@@ -259,6 +260,22 @@ class ZenohAdapter:
         attachment = self._attachment if attachment is None else attachment
         query.reply(query.key_expr, payload, encoding=_ENCODINGS[media_type], attachment=attachment)
         self._observers[operation](time.perf_counter() - started)
+        if self.settings.log_requests:
+            self._log_event(query, operation, 200, started, None, new_request_id())
+
+    def _log_event(
+        self,
+        query: zenoh.Query,
+        operation: str,
+        status: int,
+        started: float,
+        code: str | None,
+        request_id: str,
+    ) -> None:
+        key = str(query.key_expr)
+        rest = key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else ""
+        scenario = rest.partition("/")[0] if operation not in ("scenarios", "unmatched") else None
+        request_event(request_id, "zenoh", operation, scenario or None, status, started, code)
 
     def _attachment_of(self, digest: str | None) -> bytes:
         """A query reply's attachment: the replica id and the verdicts that answered (read before
@@ -273,7 +290,10 @@ class ZenohAdapter:
         return known
 
     def _reply_error(self, query: zenoh.Query, exc: BaseException, operation: str, started: float) -> None:
-        problem = problem_for(exc, str(query.key_expr))
+        request_id = new_request_id()
+        problem = problem_for(exc, str(query.key_expr), request_id)
+        if self.settings.log_requests:
+            self._log_event(query, operation, problem.status, started, problem.code, request_id)
         try:
             query.reply_err(problem_bytes(problem), encoding=_PROBLEM)
         except zenoh.ZError as send_error:  # the querier went away: nothing left to tell
