@@ -45,6 +45,7 @@ from forethought_client.errors import (
     ServiceFailureWarning,
     ServiceUnavailableError,
     TransportError,
+    UnverifiedReplyError,
 )
 from forethought_client.policy import ShieldedPolicy, shield_policy
 from forethought_client.resilience import CircuitBreaker, Retry
@@ -60,6 +61,7 @@ from forethought_client.transports import (
     Transport,
     ZenohTransport,
 )
+from forethought_client.verify import ReplyVerifier
 
 if TYPE_CHECKING:
     from forethought_client.wrappers import ShieldVectorWrapper, ShieldWrapper
@@ -87,6 +89,7 @@ __all__ = [
     "ProblemError",
     "ProtocolError",
     "QueryTimeoutError",
+    "ReplyVerifier",
     "Request",
     "RequestRejectedError",
     "Response",
@@ -103,6 +106,7 @@ __all__ = [
     "ShieldedPolicy",
     "Transport",
     "TransportError",
+    "UnverifiedReplyError",
     "Verdicts",
     "ZenohTransport",
     "select_action",

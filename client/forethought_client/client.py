@@ -25,7 +25,7 @@ import asyncio
 import json
 import re
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Literal, NamedTuple, Self, TypeVar
@@ -46,6 +46,7 @@ from forethought_client.errors import (
 from forethought_client.resilience import CircuitBreaker, Retry, counts_as_outage, is_retryable
 from forethought_client.transports.base import AsyncTransport, Request, Response, Transport, submit
 from forethought_client.transports.http import AsyncHTTPTransport, HTTPTransport
+from forethought_client.verify import ReplyVerifier, VerifyKey
 from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
     JSON_MEDIA_TYPE,
@@ -231,8 +232,8 @@ def _cache_digest(response: Response) -> str | None:
     """The verdicts digest under which an answer may be cached: the one the reply names, or None
     (nothing of it is cached, and the scenario's cached answers are dropped).
 
-    The seam for signed replies (issue 22, deliverable 6): once replies are signed, only a reply
-    whose signature verified may name its verdicts here; any other returns None.
+    Every reply reaches a reader only through ``_ClientBase._verified``: with ``verify_keys``, a
+    reply that is read here verified, so only verified answers are cached.
     """
     return response.verdicts_digest
 
@@ -373,6 +374,7 @@ class _ClientBase:
         retry: Retry,
         breaker: CircuitBreaker | Literal[False] | None,
         answer_cache: AnswerCache | Literal[False] | None = None,
+        verify_keys: Mapping[str, VerifyKey] | None = None,
     ) -> None:
         if isinstance(timeout, bool) or not isinstance(timeout, int | float) or not timeout > 0:
             raise InvalidInputError("timeout", "a positive number of seconds", timeout)
@@ -399,6 +401,15 @@ class _ClientBase:
             None if answer_cache is False else answer_cache if answer_cache is not None else AnswerCache()
         )
         """The mask batches' memory of answers (see :mod:`forethought_client.answer_cache`)."""
+        self.verifier: ReplyVerifier | None = None if verify_keys is None else ReplyVerifier(verify_keys)
+        """Checks every query reply's signature (None: replies are taken unchecked)."""
+
+    def _verified(self, request: Request, response: Response) -> Response:
+        """The one check every reply goes through, whatever the transport, before it is read (or
+        cached): with ``verify_keys``, a query reply that does not verify is an
+        UnverifiedReplyError, an outage to the retry, the breaker and the shields."""
+        verifier = self.verifier
+        return response if verifier is None else verifier.check(request, response)
 
     # -- building: (request, reader) pairs -----------------------------------------------------
     def _build_scenarios(self) -> tuple[Request, Callable[[Response], ScenarioList]]:
@@ -493,6 +504,12 @@ class Client(_ClientBase):
         answer_cache: the mask batches' memory of answers (None: a default
             :class:`~forethought_client.answer_cache.AnswerCache`; False: none, every board is
             asked every time).
+        verify_keys: the service's public keys, ``{key id: key}`` (32 raw Ed25519 bytes, PEM or
+            a ``cryptography`` public key): every query reply must carry a signature by one of
+            them for the question asked, else it is an UnverifiedReplyError (an outage: fail
+            closed). Needs the ``verify`` extra. None: replies are not checked.
+        api_key: the service's query API key, sent as ``Authorization: Bearer`` (with ``url``;
+            give a transport of your own its key yourself).
 
     Every query raises only :class:`~forethought_client.errors.ForethoughtError` subclasses:
     ``InvalidInputError`` before sending, ``TransportError`` / ``ProtocolError`` /
@@ -509,13 +526,19 @@ class Client(_ClientBase):
         retry: Retry = Retry(),
         breaker: CircuitBreaker | Literal[False] | None = None,
         answer_cache: AnswerCache | Literal[False] | None = None,
+        verify_keys: Mapping[str, VerifyKey] | None = None,
+        api_key: str | None = None,
     ) -> None:
-        super().__init__(timeout=timeout, retry=retry, breaker=breaker, answer_cache=answer_cache)
+        super().__init__(
+            timeout=timeout, retry=retry, breaker=breaker, answer_cache=answer_cache, verify_keys=verify_keys
+        )
         if (url is None) == (transport is None):
             raise InvalidInputError(
                 "url", "exactly one of url and transport", {"url": url, "transport": transport}
             )
-        self.transport: Transport = transport if transport is not None else HTTPTransport(str(url))
+        self.transport: Transport = (
+            transport if transport is not None else HTTPTransport(str(url), api_key=api_key)
+        )
 
     @classmethod
     def zenoh(
@@ -528,6 +551,7 @@ class Client(_ClientBase):
         retry: Retry = Retry(),
         breaker: CircuitBreaker | Literal[False] | None = None,
         answer_cache: AnswerCache | Literal[False] | None = None,
+        verify_keys: Mapping[str, VerifyKey] | None = None,
     ) -> Client:
         """A client whose queries are zenoh gets to the service at ``connect`` (needs the
         ``zenoh`` extra)."""
@@ -535,7 +559,12 @@ class Client(_ClientBase):
 
         transport = ZenohTransport(connect, mode=mode, prefix=prefix)
         return cls(
-            transport=transport, timeout=timeout, retry=retry, breaker=breaker, answer_cache=answer_cache
+            transport=transport,
+            timeout=timeout,
+            retry=retry,
+            breaker=breaker,
+            answer_cache=answer_cache,
+            verify_keys=verify_keys,
         )
 
     def __repr__(self) -> str:
@@ -625,7 +654,7 @@ class Client(_ClientBase):
             if waiting is None:
                 return self._send_masks(query)
             try:
-                fetched = read(waiting())
+                fetched = read(self._verified(request, waiting()))
             except ClientError as error:
                 time.sleep(self._settle(error, 1))
                 fetched = self._send(request, read, attempt=2)
@@ -669,7 +698,7 @@ class Client(_ClientBase):
             if self.breaker is not None:
                 self.breaker.before()
             try:
-                result = read(self.transport.handle(request, self.timeout))
+                result = read(self._verified(request, self.transport.handle(request, self.timeout)))
             except ClientError as error:
                 time.sleep(self._settle(error, attempt))
                 attempt += 1
@@ -692,13 +721,19 @@ class AsyncClient(_ClientBase):
         retry: Retry = Retry(),
         breaker: CircuitBreaker | Literal[False] | None = None,
         answer_cache: AnswerCache | Literal[False] | None = None,
+        verify_keys: Mapping[str, VerifyKey] | None = None,
+        api_key: str | None = None,
     ) -> None:
-        super().__init__(timeout=timeout, retry=retry, breaker=breaker, answer_cache=answer_cache)
+        super().__init__(
+            timeout=timeout, retry=retry, breaker=breaker, answer_cache=answer_cache, verify_keys=verify_keys
+        )
         if (url is None) == (transport is None):
             raise InvalidInputError(
                 "url", "exactly one of url and transport", {"url": url, "transport": transport}
             )
-        self.transport: AsyncTransport = transport if transport is not None else AsyncHTTPTransport(str(url))
+        self.transport: AsyncTransport = (
+            transport if transport is not None else AsyncHTTPTransport(str(url), api_key=api_key)
+        )
 
     def __repr__(self) -> str:
         return f"AsyncClient({self.transport!r}, timeout={self.timeout})"
@@ -777,7 +812,8 @@ class AsyncClient(_ClientBase):
             if self.breaker is not None:
                 self.breaker.before()
             try:
-                result = read(await self.transport.handle_async(request, self.timeout))
+                response = await self.transport.handle_async(request, self.timeout)
+                result = read(self._verified(request, response))
             except ClientError as error:
                 await asyncio.sleep(self._settle(error, attempt))
                 attempt += 1

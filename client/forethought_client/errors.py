@@ -10,7 +10,8 @@
     │   ├── TransportError         no answer came back
     │   │   ├── ServiceUnavailableError  cannot connect, connection lost, no zenoh queryable
     │   │   │   └── CircuitOpenError     the circuit breaker is open: the query was not sent
-    │   │   └── QueryTimeoutError        (also a TimeoutError) no answer within the timeout
+    │   │   ├── QueryTimeoutError        (also a TimeoutError) no answer within the timeout
+    │   │   └── UnverifiedReplyError     an answer whose signature does not verify (a forgery)
     │   ├── ProtocolError          an answer that is not HTTP or not the wire schema
     │   └── ProblemError           the service answered with a problem (``.problem``, ``.status``)
     │       ├── RequestRejectedError     4xx: the request is wrong (never retried, never failed open)
@@ -45,6 +46,7 @@ __all__ = [
     "ServiceFailureWarning",
     "ServiceUnavailableError",
     "TransportError",
+    "UnverifiedReplyError",
     "WireFormatError",
 ]
 
@@ -126,6 +128,14 @@ class QueryTimeoutError(TransportError, TimeoutError):
     """No answer within the timeout (also a builtin ``TimeoutError``)."""
 
     code = "timeout"
+
+
+class UnverifiedReplyError(TransportError):
+    """A reply that is unsigned, signed by an unknown key or wrongly signed, from a client that
+    holds the service's public keys (``verify_keys``): not the service's answer, so no answer at
+    all. An outage to the failure policies (a shield fails closed), retried like one."""
+
+    code = "unverified_reply"
 
 
 class ProtocolError(ClientError):

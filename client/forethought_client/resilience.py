@@ -68,10 +68,16 @@ class Retry:
         multiplier: growth of the wait between retries.
         max_backoff: the longest wait.
         jitter: each wait is scaled by a random factor in [1 - jitter, 1 + jitter].
+
+    The default waits 50, 100 and 200 ms (280 ms at least, with the jitter) before giving up:
+    longer than a zenoh router takes to drop a SIGKILLed replica on 127.0.0.1 (60 to 90 ms,
+    ``forethought bench failover``), so a query that the router sent to a replica that had just
+    died is asked again once the router routes to another. (The zenoh transport also tries another
+    replica at once, within the attempt, when it knows them from their tokens.)
     """
 
-    attempts: int = 3
-    backoff: float = 0.02
+    attempts: int = 4
+    backoff: float = 0.05
     multiplier: float = 2.0
     max_backoff: float = 0.5
     jitter: float = 0.2

@@ -33,6 +33,7 @@ integers little-endian:
 
 from __future__ import annotations
 
+import hashlib
 import re
 import struct
 from typing import Annotated, Any, Literal
@@ -55,6 +56,8 @@ __all__ = [
     "PROBLEM_MEDIA_TYPE",
     "REASONS",
     "SCENARIO_NAME_PATTERN",
+    "SIGNATURE_HEADER",
+    "SIGNATURE_KEY_ID_PATTERN",
     "SOURCES",
     "VERDICTS_DIGEST_HEADER",
     "ActionVerdict",
@@ -106,7 +109,9 @@ __all__ = [
     "key_expr",
     "liveliness_key",
     "parse_reply_attachment",
+    "replica_prefix",
     "reply_attachment",
+    "signed_message",
 ]
 
 API_VERSION = "v1"
@@ -142,9 +147,10 @@ ERROR_CODES: dict[str, str] = {
     "method_not_allowed": "The HTTP method is not one the path takes.",
     "bad_key_expression": "A zenoh key with wildcards or outside the service's prefix.",
     "scenario_not_ready": "The scenario's graph is still being built.",
+    "scenario_failed": "The scenario's build failed; it answers again once registered again.",
     "scenario_exists": "A scenario of that name is already registered.",
     "unknown_job": "No build job with that id.",
-    "unauthorized": "The admin operation needs a bearer token.",
+    "unauthorized": "No valid bearer token: the admin token, or a query API key (if the service has any).",
     "forbidden": "The bearer token is not the admin token (or admin is disabled).",
     "too_many_requests": "The client has as many queries in progress as it may; retry after `retry_after` s.",
     "malformed_http_request": "The HTTP request line or a header could not be parsed.",
@@ -676,6 +682,16 @@ def liveliness_key(replica: str, prefix: str = KEY_PREFIX) -> str:
     return f"{prefix}/replicas/{replica}"
 
 
+def replica_prefix(replica: str, prefix: str = KEY_PREFIX) -> str:
+    """The key prefix that reaches one replica only: ``<prefix>/@<replica>``.
+
+    ``<prefix>/@<replica>/<scenario>/<operation>`` asks that replica what
+    ``<prefix>/<scenario>/<operation>`` asks any. ``@<replica>`` is a zenoh *verbatim* chunk: no
+    wildcard matches it, so ``<prefix>/**`` never reaches a replica-addressed key and a query on
+    one never reaches another replica."""
+    return f"{prefix}/@{replica}"
+
+
 # -- which verdicts answered ----------------------------------------------------------------------
 VERDICTS_DIGEST_HEADER = "Forethought-Verdicts-Digest"
 """The HTTP response header of a query reply that names the verdicts that answered it: a digest
@@ -686,16 +702,20 @@ client may keep answers (a simulator scenario). Over zenoh the same digest is th
 ``verdicts`` field (:func:`reply_attachment`)."""
 
 
-def reply_attachment(replica: str, verdicts_digest: str | None = None) -> bytes:
+def reply_attachment(replica: str, verdicts_digest: str | None = None, signature: str | None = None) -> bytes:
     """A zenoh reply's attachment: the replica id, then ``;key=value`` fields.
 
     ``b"replica-a"`` (nothing named), ``b"replica-a;verdicts=<digest>"`` (a query reply, see
-    :data:`VERDICTS_DIGEST_HEADER`). A replica id never holds ``;`` (letters, digits, ``.``,
+    :data:`VERDICTS_DIGEST_HEADER`), ``...;sig=<key id>:<hex>`` (a signed query reply, see
+    :data:`SIGNATURE_HEADER`). A replica id never holds ``;`` (letters, digits, ``.``,
     ``_``, ``-``), so the part before the first ``;`` is the replica id, as the whole attachment
     was before fields were added; readers ignore fields they do not know."""
-    if verdicts_digest is None:
-        return replica.encode()
-    return f"{replica};verdicts={verdicts_digest}".encode()
+    text = replica
+    if verdicts_digest is not None:
+        text += f";verdicts={verdicts_digest}"
+    if signature is not None:
+        text += f";sig={signature}"
+    return text.encode()
 
 
 def parse_reply_attachment(attachment: bytes | None) -> tuple[str | None, dict[str, str]]:
@@ -710,6 +730,40 @@ def parse_reply_attachment(attachment: bytes | None) -> tuple[str | None, dict[s
         if sep:
             fields[name] = value
     return replica, fields
+
+
+# -- signed replies ------------------------------------------------------------------------------
+SIGNATURE_HEADER = "Forethought-Signature"
+"""The HTTP response header of a signed query reply: ``<key id>:<signature>``, the signature an
+Ed25519 one over :func:`signed_message`, in lower-case hex (128 digits). Over zenoh the same value
+is the attachment's ``sig`` field (:func:`reply_attachment`)."""
+
+SIGNATURE_KEY_ID_PATTERN = r"^[a-z0-9][a-z0-9._-]{0,63}$"
+"""What a signing key's id may be: lower case (HTTP clients may fold a header's case), no ``:``
+or ``;`` (the separators of the header and the attachment)."""
+
+SIGNED_MESSAGE_TAG = b"forethought-v1\0"
+
+
+def signed_message(
+    scenario: str,
+    operation: str,
+    media_type: str,
+    verdicts_digest: str | None,
+    request_body: bytes,
+    reply_body: bytes,
+) -> bytes:
+    """The bytes a query reply's signature covers: the answer bound to its question.
+
+    ``b"forethought-v1\\0" + scenario + b"\\0" + operation + b"\\0" + reply media type + b"\\0"
+    + verdicts digest (empty if none) + b"\\0" + sha256(request body) + sha256(reply body)``
+    (the names UTF-8, the two digests 32 raw bytes each). A genuine reply replayed for another
+    board, another scenario or operation, under another media type or another verdicts digest
+    does not verify."""
+    head = f"{scenario}\0{operation}\0{media_type}\0{verdicts_digest or ''}\0".encode()
+    return b"".join(
+        (SIGNED_MESSAGE_TAG, head, hashlib.sha256(request_body).digest(), hashlib.sha256(reply_body).digest())
+    )
 
 
 # -- binary batches ------------------------------------------------------------------------------

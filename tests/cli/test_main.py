@@ -25,9 +25,10 @@ SUITE_OPTIONS = {
         "--zenoh-clients",
         "--max-growth",
     },
+    "failover": {"--rounds", "--round-seconds", "--streams", "--min-share"},
 }
-"""Options that belong to one suite only (``--scenario`` is shared by service, client and soak,
-``--scenarios`` by service and soak)."""
+"""Options that belong to one suite only (``--scenario`` is shared by service, client, soak and
+failover, ``--scenarios`` and ``--ready-timeout`` by service, soak and failover)."""
 
 
 def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:

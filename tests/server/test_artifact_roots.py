@@ -284,7 +284,7 @@ def test_a_failed_build_tells_the_admin_why_and_the_public_only_that_it_failed(
     assert described.json()["status"] == "failed" and described.json()["job_id"] == job.id
     assert job.id in described.json()["error"]
     busy = app_client.post("/v1/scenarios/broken/safe-actions", json={"board": [[0]]})
-    assert busy.status_code == 503 and busy.json()["code"] == "scenario_not_ready"
+    assert busy.status_code == 409 and busy.json()["code"] == "scenario_failed"
     for text in public:
         assert str(layout.base) not in text and "model.json" not in text and "JSON" not in text, text
 

@@ -9,6 +9,7 @@ schemathesis reuses the names it has seen and would remove the scenarios the oth
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -21,6 +22,8 @@ from .conftest import LiveService, start_service, wait_ready
 
 CONFIG = Path(__file__).with_name("schemathesis.toml")
 TOKEN = "contract-token"
+EXAMPLES = int(os.environ.get("FORETHOUGHT_CONTRACT_EXAMPLES", "25"))
+"""Examples per operation: 25 in the test command; the long run sets 200 (docs/service.md)."""
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +55,7 @@ def schemathesis(server: LiveService, report: Path, *selection: str) -> dict[str
         "--header",
         f"Authorization: Bearer {TOKEN}",
         "--max-examples",
-        "25",
+        str(EXAMPLES),
         "--seed",
         "7",
         "--workers",
@@ -67,7 +70,9 @@ def schemathesis(server: LiveService, report: Path, *selection: str) -> dict[str
         *selection,
     ]
     # In the report's folder: schemathesis leaves its cache (.schemathesis/) where it runs.
-    run = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=report.parent)
+    run = subprocess.run(
+        command, capture_output=True, text=True, timeout=300 * max(1, EXAMPLES // 25), cwd=report.parent
+    )
     summary: dict[str, object] = json.loads(report.read_text())
     assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
     return summary

@@ -407,7 +407,7 @@ def test_a_failed_scenario_withholds_no_other_from_zenoh(tmp_path: Path) -> None
                 if spec["name"] == "broken":
                     assert replies[0].err is not None
                     problem = json.loads(bytes(replies[0].err.payload.to_bytes()))
-                    assert problem["code"] == "scenario_not_ready" and problem["status"] == 503
+                    assert problem["code"] == "scenario_failed" and problem["status"] == 409
                 else:
                     assert replies[0].ok is not None, spec["name"]
         finally:

@@ -193,3 +193,23 @@ def test_stopping_one_replica_mid_stream_loses_no_query(
     if stop == signal.SIGTERM:
         assert replicas[stopped].process.returncode == 0, replicas[stopped].tail()
     print(f"{stop.name}: {stream} queries, {retries} retried, answered by {sorted(set(answered_by))}")
+
+
+def test_a_replica_addressed_key_reaches_that_replica_only(client: zenoh.Session) -> None:
+    body = json.dumps({"board": boards()[0].tolist()}).encode()
+    plain = [r.ok.payload.to_bytes() for r in client.get(KEY, payload=body, timeout=10) if r.ok is not None]
+    for name in ("replica-a", "replica-b"):
+        key = f"{wire.replica_prefix(name)}/sokoban-0/safe-actions"
+        replies = list(
+            client.get(
+                key,
+                payload=body,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=10,
+            )
+        )
+        assert [replica_of(r.ok) for r in replies if r.ok is not None] == [name], f"{key}: {len(replies)}"
+        assert replies[0].ok.payload.to_bytes() == plain[0], f"{key}: not the plain key's answer"
+    # the plain keys' wildcard never reaches the verbatim @<replica> chunk
+    assert not list(client.get(f"{wire.replica_prefix('nobody')}/sokoban-0/safe-actions", timeout=2))

@@ -6,7 +6,8 @@ Forethought service needs: one request at a time per connection (no pipelining),
 default. That is why it is fast: a request is one pre-built header block plus the body, and a
 response head is read with a few ``str.find`` calls for the headers that matter
 (``content-length``, ``transfer-encoding``, ``connection``, ``content-type``, and the service's
-``forethought-verdicts-digest``) instead of a parse of every header into a mapping.
+``forethought-verdicts-digest`` and ``forethought-signature``) instead of a parse of every
+header into a mapping.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from forethought_client.errors import ProtocolError
-from forethought_client.wire import VERDICTS_DIGEST_HEADER
+from forethought_client.wire import SIGNATURE_HEADER, VERDICTS_DIGEST_HEADER
 
 MAX_HEAD_BYTES = 64 * 1024
 """The most bytes a response's status line and headers may take."""
@@ -22,18 +23,23 @@ MAX_HEAD_BYTES = 64 * 1024
 
 _DIGEST = VERDICTS_DIGEST_HEADER.lower()
 _DIGEST_FIELD = f"\r\n{_DIGEST}:".encode()
+_SIGNATURE = SIGNATURE_HEADER.lower()
+_SIGNATURE_FIELD = f"\r\n{_SIGNATURE}:".encode()
 
 
 class HTTPResponse(NamedTuple):
     """A parsed response: status, media type (lower case, no parameters), the whole body,
     whether the connection may carry another request, and the verdicts that answered (the
-    :data:`~forethought_client.wire.VERDICTS_DIGEST_HEADER` header, None without one)."""
+    :data:`~forethought_client.wire.VERDICTS_DIGEST_HEADER` header, None without one) and the
+    signature (the :data:`~forethought_client.wire.SIGNATURE_HEADER` header, lower case, as the
+    service writes it: a key id and hex digits)."""
 
     status: int
     media_type: str
     body: bytes
     keep_alive: bool
     verdicts_digest: str | None = None
+    signature: str | None = None
 
 
 def _header(head: str, name: str) -> str | None:
@@ -76,8 +82,14 @@ def parse_whole(data: bytes) -> HTTPResponse | None:
     media_type = (_field(head, b"\r\ncontent-type:") or b"").split(b";", 1)[0].strip().decode("latin-1")
     keep_alive = b"close" not in (_field(head, b"\r\nconnection:") or b"")
     digest = _field(head, _DIGEST_FIELD)
+    signature = _field(head, _SIGNATURE_FIELD)
     return HTTPResponse(
-        status, media_type, data[end + 4 :], keep_alive, None if digest is None else digest.decode("latin-1")
+        status,
+        media_type,
+        data[end + 4 :],
+        keep_alive,
+        None if digest is None else digest.decode("latin-1"),
+        None if signature is None else signature.decode("latin-1"),
     )
 
 
@@ -87,12 +99,13 @@ class ResponseParser:
     One parser serves one response; make a new one (cheap) for the next request.
     """
 
-    __slots__ = ("_buffer", "_chunked", "_digest", "_head", "_length", "_until_close")
+    __slots__ = ("_buffer", "_chunked", "_digest", "_head", "_length", "_signature", "_until_close")
 
     def __init__(self) -> None:
         self._buffer = bytearray()
         self._head: tuple[int, str, bool] | None = None
         self._digest: str | None = None
+        self._signature: str | None = None
         self._length = -1
         self._chunked = False
         self._until_close = False
@@ -118,7 +131,7 @@ class ResponseParser:
         """
         if self._head is not None and self._until_close:
             status, media_type, _ = self._head
-            return HTTPResponse(status, media_type, bytes(self._buffer), False, self._digest)
+            return HTTPResponse(status, media_type, bytes(self._buffer), False, self._digest, self._signature)
         raise ProtocolError(
             "the connection closed in the middle of a response"
             if self.started
@@ -160,6 +173,7 @@ class ResponseParser:
                 keep_alive = False
             self._head = (status, media_type, keep_alive)
             self._digest = _header(head, _DIGEST)
+            self._signature = _header(head, _SIGNATURE)
             return True
 
     def _try_body(self) -> HTTPResponse | None:
@@ -170,10 +184,14 @@ class ResponseParser:
                 return None
             if len(self._buffer) > self._length:
                 raise ProtocolError("more bytes than Content-Length (the server pipelined?)")
-            return HTTPResponse(status, media_type, bytes(self._buffer), keep_alive, self._digest)
+            return HTTPResponse(
+                status, media_type, bytes(self._buffer), keep_alive, self._digest, self._signature
+            )
         if self._chunked:
             body = self._dechunk()
-            return None if body is None else HTTPResponse(status, media_type, body, keep_alive, self._digest)
+            if body is None:
+                return None
+            return HTTPResponse(status, media_type, body, keep_alive, self._digest, self._signature)
         return None  # until close
 
     def _dechunk(self) -> bytes | None:

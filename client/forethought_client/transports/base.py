@@ -40,7 +40,10 @@ class Response(NamedTuple):
     A response that is not ok carries a :class:`~forethought_client.wire.Problem` body. A query
     reply names the verdicts that answered it in ``verdicts_digest`` (the
     :data:`~forethought_client.wire.VERDICTS_DIGEST_HEADER` header, or the zenoh attachment's
-    ``verdicts`` field; None where the service names none).
+    ``verdicts`` field; None where the service names none), and a signed reply its signature in
+    ``signature`` (``<key id>:<hex>``: the :data:`~forethought_client.wire.SIGNATURE_HEADER`
+    header, or the attachment's ``sig`` field; checked by the client, see
+    :mod:`forethought_client.verify`).
     """
 
     ok: bool
@@ -48,6 +51,7 @@ class Response(NamedTuple):
     media_type: str = JSON_MEDIA_TYPE
     status: int | None = None
     verdicts_digest: str | None = None
+    signature: str | None = None
 
 
 @runtime_checkable

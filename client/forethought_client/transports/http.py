@@ -80,9 +80,10 @@ def _parse_url(url: str) -> tuple[str, int, str]:
 class _Heads:
     """Pre-built request heads, one per (operation, scenario, media types): only the length varies."""
 
-    def __init__(self, host_header: str, root: str) -> None:
+    def __init__(self, host_header: str, root: str, api_key: str | None = None) -> None:
         self._host = host_header
         self._root = root
+        self._authorization = None if api_key is None else f"Authorization: Bearer {api_key}"
         self._heads: dict[tuple[str, str | None, str, str], tuple[bytes, bool]] = {}
 
     def encode(self, request: Request) -> bytes:
@@ -93,6 +94,8 @@ class _Heads:
             lines = [f"{method} {target} HTTP/1.1", f"Host: {self._host}", f"Accept: {request.accept}"]
             if method == "POST":
                 lines.append(f"Content-Type: {request.media_type}")
+                if self._authorization is not None:  # the query API key (queries are the POSTs)
+                    lines.append(self._authorization)
             head = ("\r\n".join(lines) + "\r\n").encode("latin-1")
             if len(self._heads) >= 1024:
                 self._heads.clear()
@@ -103,9 +106,27 @@ class _Heads:
         return head + b"\r\n"
 
 
+def _api_key(api_key: str | None) -> str | None:
+    """``api_key`` if it can travel in a header (printable ASCII, no spaces), else InvalidInputError."""
+    if api_key is not None and (
+        not isinstance(api_key, str)
+        or not api_key
+        or not api_key.isascii()
+        or not api_key.isprintable()
+        or " " in api_key
+    ):
+        raise InvalidInputError("api_key", "printable ASCII without spaces", type(api_key).__name__)
+    return api_key
+
+
 def _to_response(parsed: HTTPResponse) -> Response:
     return Response(
-        200 <= parsed.status < 300, parsed.body, parsed.media_type, parsed.status, parsed.verdicts_digest
+        200 <= parsed.status < 300,
+        parsed.body,
+        parsed.media_type,
+        parsed.status,
+        parsed.verdicts_digest,
+        parsed.signature,
     )
 
 
@@ -120,17 +141,26 @@ class HTTPTransport:
         url: the service's root, e.g. ``"http://127.0.0.1:8000"`` (a path prefix is kept).
         pool_size: connections kept open for reuse (one per concurrent caller is enough).
         connect_timeout: seconds to open a connection (None: the request's timeout).
+        api_key: sent with every query as ``Authorization: Bearer <api_key>`` (the service's
+            ``query_api_keys``); None: none sent.
 
     Thread-safe without a lock: ``list.pop`` and ``list.append`` are atomic, and a socket taken
     from the pool belongs to one caller until it is put back.
     """
 
-    def __init__(self, url: str, *, pool_size: int = 4, connect_timeout: float | None = None) -> None:
+    def __init__(
+        self,
+        url: str,
+        *,
+        pool_size: int = 4,
+        connect_timeout: float | None = None,
+        api_key: str | None = None,
+    ) -> None:
         if isinstance(pool_size, bool) or not isinstance(pool_size, int) or pool_size < 1:
             raise InvalidInputError("pool_size", "a positive int", pool_size)
         self.url = url
         self._host, self._port, root = _parse_url(url)
-        self._heads = _Heads(f"{self._host}:{self._port}", root)
+        self._heads = _Heads(f"{self._host}:{self._port}", root, _api_key(api_key))
         self._pool: list[socket.socket] = []
         self._budgets: dict[socket.socket, float] = {}  # each pooled socket's timeout as set
         self._pool_size = pool_size
@@ -160,13 +190,7 @@ class HTTPTransport:
                 self._pool.append(sock)
             else:
                 self._discard(sock)
-            return Response(
-                200 <= parsed.status < 300,
-                parsed.body,
-                parsed.media_type,
-                parsed.status,
-                parsed.verdicts_digest,
-            )
+            return _to_response(parsed)
 
     def close(self) -> None:
         self._closed = True
@@ -245,12 +269,19 @@ class AsyncHTTPTransport:
     A transport belongs to one event loop.
     """
 
-    def __init__(self, url: str, *, pool_size: int = 8, connect_timeout: float | None = None) -> None:
+    def __init__(
+        self,
+        url: str,
+        *,
+        pool_size: int = 8,
+        connect_timeout: float | None = None,
+        api_key: str | None = None,
+    ) -> None:
         if isinstance(pool_size, bool) or not isinstance(pool_size, int) or pool_size < 1:
             raise InvalidInputError("pool_size", "a positive int", pool_size)
         self.url = url
         self._host, self._port, root = _parse_url(url)
-        self._heads = _Heads(f"{self._host}:{self._port}", root)
+        self._heads = _Heads(f"{self._host}:{self._port}", root, _api_key(api_key))
         self._pool: list[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = []
         self._pool_size = pool_size
         self._connect_timeout = connect_timeout

@@ -7,15 +7,27 @@ The session it opens is loopback-friendly and explicit: no multicast or gossip s
 listening socket, only the ``connect`` endpoints, retried every 0.1 s to 1 s while the service is
 away, so a service that comes back is found again without a restart.
 
+Queries spread over the ready replicas: the transport watches their liveliness tokens
+(``<prefix>/replicas/<replica id>``, a liveliness subscriber with history) and asks each query of
+the next one in turn on its replica-addressed key (``<prefix>/@<replica id>/...``,
+``wire.replica_prefix``). A replica that gives no reply (gone, or silent until the timeout) is
+skipped for ``quarantine`` seconds or until its token comes back, and the same query goes at once
+to the next replica while the attempt has time left (queries are idempotent). With no replica
+known (the tokens not seen yet, or every one skipped) a query goes on the plain key and the router
+picks. A query that no replica answered stays a failure (a transport error for the client's retry
+and failure policy).
+
 Unless ``ZENOH_RUNTIME`` is set, the process's zenoh runtimes are folded into one worker thread
 (:data:`COMPACT_RUNTIME`, see :func:`prefer_compact_runtime`).
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import os
+import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
@@ -32,10 +44,12 @@ from forethought_client.wire import (
     KEY_PREFIX,
     PROBLEM_MEDIA_TYPE,
     key_expr,
+    liveliness_key,
     parse_reply_attachment,
+    replica_prefix,
 )
 
-__all__ = ["COMPACT_RUNTIME", "ZenohTransport", "prefer_compact_runtime", "session_config"]
+__all__ = ["COMPACT_RUNTIME", "ReadyReplicas", "ZenohTransport", "prefer_compact_runtime", "session_config"]
 
 #: zenoh's runtimes (application, network, accept, rx, tx) handed over to one worker thread.
 #: zenoh's default gives them threads of their own, so every query hops between threads twice
@@ -107,6 +121,9 @@ class ZenohTransport:
         prefix: the service's key prefix.
         session: an open ``zenoh.Session`` to use instead (not closed by :meth:`close`).
         config: a ``zenoh.Config`` to open the session with instead of :func:`session_config`.
+        spread: spread the queries over the ready replicas (False: every query on the plain key,
+            to the replica the router picks).
+        quarantine: seconds a replica that gave no reply is skipped (unless its token comes back).
     """
 
     def __init__(
@@ -117,11 +134,15 @@ class ZenohTransport:
         prefix: str = KEY_PREFIX,
         session: Any = None,
         config: Any = None,
+        spread: bool = True,
+        quarantine: float = 2.0,
     ) -> None:
         if isinstance(connect, str):
             raise InvalidInputError("connect", "a list of endpoints like ['tcp/127.0.0.1:7447']", connect)
         if mode not in ("peer", "client"):
             raise InvalidInputError("mode", "'peer' or 'client'", mode)
+        if isinstance(quarantine, bool) or not isinstance(quarantine, int | float) or quarantine < 0:
+            raise InvalidInputError("quarantine", "a non-negative number of seconds", quarantine)
         self._zenoh = _zenoh()
         self.connect = list(connect)
         self.prefix = prefix
@@ -134,8 +155,18 @@ class ZenohTransport:
             for media_type in (JSON_MEDIA_TYPE, PROBLEM_MEDIA_TYPE)
         }
         self._keys: dict[tuple[str | None, str], str] = {}  # (scenario, operation) -> key expression
+        self._addressed: dict[tuple[str, str], str] = {}  # (replica, plain key) -> replica's key
+        self._replicas = ReadyReplicas(quarantine)
+        self.answered: collections.Counter[str] = collections.Counter()
+        """Answers (ok or problem) per replica asked; ``""`` for the plain key. A replica-addressed
+        key reaches that replica only, so this is who answered. Kept without a lock: exact for a
+        transport used by one thread, close to it for one that threads share."""
+        self._spread = spread
+        self._watch: Any = None  # the liveliness subscriber on the replicas' tokens
         self._closed = False
-        if session is None:
+        if session is not None:
+            self._watch_replicas(session)
+        else:
             # A peer session always opens; a client one needs its router up. If it is down, the
             # queries say so (ServiceUnavailableError) and try again: an outage, not a crash.
             with contextlib.suppress(ServiceUnavailableError):
@@ -149,21 +180,50 @@ class ZenohTransport:
         """The zenoh session (opened on demand if the first attempt failed)."""
         return self._open()
 
+    @property
+    def replicas(self) -> list[str]:
+        """The ready replicas this transport knows from their liveliness tokens (sorted)."""
+        return self._replicas.known()
+
     def handle(self, request: Request, timeout: float) -> Response:
         start = time.monotonic()
-        return self._wait(self._get(request, timeout), request, timeout, start)
+        replica = self._replicas.pick()
+        return self._answer(request, timeout, start, replica, self._get(request, timeout, replica))
 
     def submit(self, request: Request, timeout: float) -> Callable[[], Response]:
         """Send ``request`` now (a zenoh get returns at once, its replies come into a channel) and
         return what waits for the answer: the caller computes meanwhile (see
         :meth:`~forethought_client.Client.submit_safe_masks`)."""
         start = time.monotonic()
-        replies = self._get(request, timeout)
-        return lambda: self._wait(replies, request, timeout, start)
+        replica = self._replicas.pick()
+        replies = self._get(request, timeout, replica)
+        return lambda: self._answer(request, timeout, start, replica, replies)
 
-    def _get(self, request: Request, timeout: float) -> Any:
+    def _answer(
+        self, request: Request, timeout: float, start: float, replica: str | None, replies: Any
+    ) -> Response:
+        """The answer to ``replies`` (a get sent to ``replica``, None: the plain key); when that
+        replica gives none, the same query to the next one while the attempt has time left."""
+        tried: list[str] = []
+        while True:
+            try:
+                response = self._wait(replies, request, timeout, start)
+                self.answered[replica or ""] += 1
+                return response
+            except (ServiceUnavailableError, QueryTimeoutError):
+                if replica is None:
+                    raise
+                self._replicas.failed(replica)
+                tried.append(replica)
+                left = timeout - (time.monotonic() - start)
+                if left < 0.1 * timeout:
+                    raise
+                replica = self._replicas.pick(skip=tried)  # None: the plain key, a last try
+                replies = self._get(request, left, replica)
+
+    def _get(self, request: Request, timeout: float, replica: str | None = None) -> Any:
         session = self._open()
-        key = self._key(request)
+        key = self._key(request) if replica is None else self._replica_key(request, replica)
         encoding = self._encodings.get(request.media_type)
         if encoding is None:
             encoding = self._encodings[request.media_type] = self._zenoh.Encoding(request.media_type)
@@ -184,12 +244,14 @@ class ZenohTransport:
                 sample = reply.ok
                 if sample is not None:
                     body = sample.payload.to_bytes()
+                    fields = _attachment_fields(sample.attachment)
                     return Response(
                         True,
                         body,
                         self._media_type(sample.encoding),
                         None,
-                        _verdicts_digest(sample.attachment),
+                        fields.get("verdicts"),
+                        fields.get("sig"),
                     )
                 error = reply.err
                 return Response(False, error.payload.to_bytes(), self._media_type(error.encoding))
@@ -203,6 +265,11 @@ class ZenohTransport:
 
     def close(self) -> None:
         self._closed = True
+        watch, self._watch = self._watch, None
+        if watch is not None and self._session is not None:
+            with contextlib.suppress(self._zenoh.ZError):
+                watch.undeclare()
+        self._replicas.clear()
         if self._owned and self._session is not None:
             self._session.close()
         self._session = None
@@ -218,7 +285,34 @@ class ZenohTransport:
             self._session = self._zenoh.open(config)
         except self._zenoh.ZError as exc:
             raise ServiceUnavailableError(f"cannot open a zenoh session to {self.connect}: {exc}") from exc
+        self._watch_replicas(self._session)
         return self._session
+
+    def _watch_replicas(self, session: Any) -> None:
+        """Follow the replicas' liveliness tokens (the ones already there come as history)."""
+        if not self._spread:
+            return
+        tokens = liveliness_key("*", self.prefix)
+        try:
+            self._watch = session.liveliness().declare_subscriber(tokens, self._on_token, history=True)
+        except self._zenoh.ZError:  # the queries still go, on the plain key
+            self._watch = None
+
+    def _on_token(self, sample: Any) -> None:
+        replica = str(sample.key_expr).rsplit("/", 1)[1]
+        if sample.kind == self._zenoh.SampleKind.PUT:
+            self._replicas.alive(replica)
+        else:
+            self._replicas.gone(replica)
+
+    def _replica_key(self, request: Request, replica: str) -> str:
+        plain = self._key(request)
+        known = self._addressed.get((replica, plain))
+        if known is None:
+            known = f"{replica_prefix(replica, self.prefix)}/{plain[len(self.prefix) + 1 :]}"
+            if len(self._addressed) < _KEYS_KEPT:
+                self._addressed[(replica, plain)] = known
+        return known
 
     def _key(self, request: Request) -> str:
         known = self._keys.get((request.scenario, request.operation))
@@ -243,9 +337,75 @@ class ZenohTransport:
         return text or JSON_MEDIA_TYPE
 
 
-def _verdicts_digest(attachment: Any) -> str | None:
-    """The verdicts a reply names in its attachment (``wire.reply_attachment``), or None."""
+def _attachment_fields(attachment: Any) -> dict[str, str]:
+    """The fields a reply's attachment names (``wire.reply_attachment``: ``verdicts``, ``sig``)."""
     if attachment is None:
-        return None
-    _, fields = parse_reply_attachment(attachment.to_bytes())
-    return fields.get("verdicts")
+        return {}
+    return parse_reply_attachment(attachment.to_bytes())[1]
+
+
+class ReadyReplicas:
+    """The replicas a client knows from their liveliness tokens, handed out in turn.
+
+    :meth:`pick` gives the next replica round robin, passing over those in ``skip`` and those
+    that :meth:`failed` less than ``quarantine`` seconds ago (a token that comes back ends the
+    quarantine at once); None when no replica is left. Thread-safe: the zenoh thread reports the
+    tokens while the callers pick.
+    """
+
+    def __init__(self, quarantine: float = 2.0, clock: Callable[[], float] = time.monotonic) -> None:
+        self.quarantine = float(quarantine)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._live: list[str] = []  # sorted
+        self._failed: dict[str, float] = {}  # replica -> when its quarantine ends
+        self._turn = 0
+
+    def known(self) -> list[str]:
+        """The replicas whose tokens are up, quarantined or not (sorted)."""
+        with self._lock:
+            return list(self._live)
+
+    def alive(self, replica: str) -> None:
+        """``replica``'s token is up (again): it takes queries from now on."""
+        with self._lock:
+            self._failed.pop(replica, None)
+            if replica not in self._live:
+                self._live = sorted([*self._live, replica])
+
+    def gone(self, replica: str) -> None:
+        """``replica``'s token is gone: it takes no more queries."""
+        with self._lock:
+            self._failed.pop(replica, None)
+            if replica in self._live:
+                self._live = [r for r in self._live if r != replica]
+
+    def failed(self, replica: str) -> None:
+        """``replica`` gave no reply: skip it for ``quarantine`` seconds."""
+        with self._lock:
+            if replica in self._live:
+                self._failed[replica] = self._clock() + self.quarantine
+
+    def clear(self) -> None:
+        with self._lock:
+            self._live, self._failed = [], {}
+
+    def pick(self, skip: Sequence[str] = ()) -> str | None:
+        """The next replica to ask (round robin), or None when none is left."""
+        with self._lock:
+            count = len(self._live)
+            if not count:
+                return None
+            now = self._clock()
+            for step in range(count):
+                replica = self._live[(self._turn + step) % count]
+                if replica in skip:
+                    continue
+                ends = self._failed.get(replica)
+                if ends is not None:
+                    if now < ends:
+                        continue
+                    del self._failed[replica]
+                self._turn = (self._turn + step + 1) % count
+                return replica
+            return None

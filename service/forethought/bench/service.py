@@ -405,6 +405,20 @@ def reachable_boards(world: str) -> NDArray[np.uint8]:
     return graph.boards[graph.expanded]
 
 
+def _signing_env(folder: Path) -> dict[str, str]:
+    """A fresh Ed25519 key in ``folder`` and the service's settings that sign with it."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    key_file = folder / "signing.pem"
+    key_file.write_bytes(
+        Ed25519PrivateKey.generate().private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+        )
+    )
+    return {"FORETHOUGHT_SIGNING_KEY_FILE": str(key_file), "FORETHOUGHT_SIGNING_KEY_ID": "bench"}
+
+
 def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> dict[str, Any]:
     import zenoh
 
@@ -435,7 +449,11 @@ def run_service_bench(args: argparse.Namespace, log: Callable[[str], None]) -> d
     session = next_session = None
     try:
         log(f"starting the service (HTTP {http_port}, zenoh {service_zenoh}); logs in {folder}")
-        service = start("service", serve, folder, {"FORETHOUGHT_LOG_LEVEL": "warning"})
+        service_env = {"FORETHOUGHT_LOG_LEVEL": "warning"}
+        if getattr(args, "sign", False):
+            service_env.update(_signing_env(folder))
+            log("the service signs every reply (--sign)")
+        service = start("service", serve, folder, service_env)
         processes.append(service)
         wait_http(http_port, "/readyz", args.ready_timeout, service)
         describe = RawHTTP(http_port)

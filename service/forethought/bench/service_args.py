@@ -37,6 +37,10 @@ def add_service_bench_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     group.add_argument("--bounded-rounds", type=int, default=3, help="bounded work: rounds (default 3)")
     group.add_argument(
+        "--sign", action="store_true",
+        help="give the service an Ed25519 signing key (made here): every reply it sends is signed",
+    )  # fmt: skip
+    group.add_argument(
         "--bounded-quiet-seconds", type=float, default=4.0,
         help="bounded work: seconds of quiet single queries after each round (default 4, the time a "
         "client's expansion bucket takes to refill)",

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from forethought.bench.client import add_client_bench_arguments
+from forethought.bench.failover import add_failover_bench_arguments
 from forethought.bench.scale import add_scale_bench_arguments
 from forethought.bench.service_args import add_service_bench_arguments
 from forethought.bench.soak import add_soak_bench_arguments
@@ -203,6 +204,12 @@ def _cmd_bench_soak(args: argparse.Namespace) -> int:
     return run_soak_bench_command(args)
 
 
+def _cmd_bench_failover(args: argparse.Namespace) -> int:
+    from forethought.bench.failover import run_failover_bench_command
+
+    return run_failover_bench_command(args)
+
+
 def _cmd_bench_scale(args: argparse.Namespace) -> int:
     from forethought.bench.scale import run_scale_bench_command
 
@@ -220,6 +227,8 @@ BENCH_SUITES: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None] | N
     "scale": ("build, judge and query whole Sokoban levels", add_scale_bench_arguments, _cmd_bench_scale),
     "soak": ("HTTP and zenoh clients for minutes: errors and the service's memory", add_soak_bench_arguments,
              _cmd_bench_soak),
+    "failover": ("two replicas behind a zenoh router, one SIGKILLed mid-stream: lost queries and shares",
+                 add_failover_bench_arguments, _cmd_bench_failover),
 }  # fmt: skip
 """Each suite of ``forethought bench``: its help line, its options, and what runs it."""
 

@@ -22,6 +22,7 @@ OpenAPI document is generated from the wire models (:func:`openapi_document`).
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import re
 import secrets
@@ -56,6 +57,7 @@ from forethought.server.operations import answer, media_kind
 from forethought.server.problems import problem_bytes, problem_for, problem_for_code, problem_from_validation
 from forethought.server.registry import ScenarioRegistry
 from forethought.server.settings import ServiceSettings, get_settings
+from forethought.server.signing import load_signer
 from forethought.server.verdicts_digest import verdicts_digest
 from forethought_client import wire
 from forethought_client.wire import (
@@ -102,6 +104,23 @@ def request_id_of(scope: Scope) -> str:
 
 
 _DIGEST_HEADER = wire.VERDICTS_DIGEST_HEADER.lower().encode()
+_SIGNATURE_HEADER = wire.SIGNATURE_HEADER.lower().encode()
+
+
+def api_key_digests(settings: ServiceSettings) -> frozenset[bytes]:
+    """The sha256 of each query API key: a presented key is hashed and looked up, so the lookup's
+    timing says nothing about how much of a key was right (constant time in the key)."""
+    return frozenset(hashlib.sha256(k.get_secret_value().encode()).digest() for k in settings.query_api_keys)
+
+
+def check_api_key(request: Request, digests: frozenset[bytes]) -> None:
+    """A query's ``Authorization: Bearer <key>`` must name one of the API keys (when any is set)."""
+    header = request.headers.get("authorization")
+    if header is None:
+        raise UnauthorizedError("queries need an 'Authorization: Bearer <API key>' header")
+    scheme, _, key = header.partition(" ")
+    if scheme.lower() != "bearer" or hashlib.sha256(key.strip().encode()).digest() not in digests:
+        raise UnauthorizedError("the bearer token is not an API key of this service")
 
 
 # -- dependencies ---------------------------------------------------------------------------------
@@ -366,7 +385,7 @@ def _answers(name: str | None, *errors: int, status: int = 200, binary: bool = F
     """The responses of an operation: its answer and the problems it can give."""
     descriptions = {
         400: "Malformed body (not JSON, not a binary batch).",
-        401: "No bearer token.",
+        401: "No bearer token (admin), or no valid API key (queries, where the service has keys).",
         403: "Wrong token, or admin disabled.",
         404: "Unknown scenario or job.",
         409: "The scenario already exists.",
@@ -390,7 +409,7 @@ def _answers(name: str | None, *errors: int, status: int = 200, binary: bool = F
     return out
 
 
-_QUERY_ERRORS = (400, 404, 413, 415, 422, 429, 503)
+_QUERY_ERRORS = (400, 401, 404, 409, 413, 415, 422, 429, 503)
 _ADMIN_ERRORS = (401, 403)
 
 
@@ -449,9 +468,11 @@ def _add_examples(document: dict[str, Any]) -> None:
 
 
 async def _query(operation: str, request: Request) -> Response:
+    state = request.app.state
+    if state.api_keys:
+        check_api_key(request, state.api_keys)
     body = await request.body()
     scenario: str = request.path_params["scenario"]
-    state = request.app.state
     peer = request.scope.get("client")  # (host, port); the host is the client (docs: Bounded work)
     digest = verdicts_digest(state.registry, scenario)  # before the answer (see verdicts_digest)
     reply = answer(
@@ -462,12 +483,16 @@ async def _query(operation: str, request: Request) -> Response:
         request.headers.get("content-type"),
         client=peer[0] if peer else "unknown",
         admission=state.admission,
+        verdicts=digest,
+        signer=state.signer,
     )
     if not isinstance(reply, Reply):  # expands states or rebuilds the scenario: off the loop
         reply = await run_in_threadpool(reply)
     response = Response(reply.payload, media_type=reply.media_type)
     if digest is not None:  # which verdicts answered: a client may keep them (docs/client.md)
         response.raw_headers.append((_DIGEST_HEADER, digest.encode()))
+    if reply.signature is not None:  # the answer bound to this question (docs: Verified answers)
+        response.raw_headers.append((_SIGNATURE_HEADER, reply.signature.encode()))
     return response
 
 
@@ -677,7 +702,9 @@ def create_app(settings: ServiceSettings | None = None, *, serve_zenoh: bool | N
         if zenoh_on:
             from forethought.server.zenoh_adapter import ZenohAdapter
 
-            adapter = ZenohAdapter(registry, metrics, admission=app.state.admission)  # one set of limits
+            adapter = ZenohAdapter(  # one set of limits, one signing key
+                registry, metrics, admission=app.state.admission, signer=app.state.signer
+            )
             adapter.open()
         try:
             yield
@@ -697,6 +724,8 @@ def create_app(settings: ServiceSettings | None = None, *, serve_zenoh: bool | N
     )
     app.state.settings = resolved
     app.state.admission = Admission(resolved)
+    app.state.signer = load_signer(resolved)  # a bad key file stops the start-up here
+    app.state.api_keys = api_key_digests(resolved)
     _add_query_routes(app)
     app.include_router(router)
 

@@ -44,6 +44,10 @@ class Reply(NamedTuple):
     """States answered, by where their verdicts came from (graph, expanded, unknown)."""
     n_safe: int
     n_unsafe: int
+    signature: str | None = None
+    """``<key id>:<hex>`` once signed (:mod:`~forethought.server.signing`); kept by the reply cache."""
+    signed_verdicts: str | None = None
+    """The verdicts digest the signature was made under (a hit under another is signed again)."""
 
 
 def by_source(codes: NDArray[np.uint8]) -> dict[str, int]:

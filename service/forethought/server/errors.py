@@ -10,6 +10,7 @@
         ├── UnknownOperationError      no such operation (HTTP path or zenoh key)
         ├── BadKeyExpressionError      a zenoh key with wildcards or outside the prefix
         ├── ScenarioNotReadyError      the scenario's graph is still being built
+        ├── ScenarioFailedError        the scenario's build failed (registered again, it rebuilds)
         ├── ScenarioExistsError        a name already registered
         ├── UnknownJobError            no build job with that id
         ├── UnauthorizedError          an admin operation without a bearer token
@@ -59,6 +60,12 @@ class BadKeyExpressionError(ServiceError):
 
 class ScenarioNotReadyError(ServiceError):
     code = "scenario_not_ready"
+
+
+class ScenarioFailedError(ServiceError):
+    """The scenario's build failed: nothing to wait for until it is registered again (409)."""
+
+    code = "scenario_failed"
 
 
 class ScenarioExistsError(ServiceError):

@@ -9,7 +9,8 @@ concurrency limit) and runs within the expansion budget its ticket holds. Either
 cache, the scenario's runtime and the metrics are taken care of here; errors are the typed
 exceptions the adapters turn into problem details.
 
-Decoding happens here (:func:`prepare`); the bytes sent come from
+Signing happens here too (:mod:`~forethought.server.signing`), so both adapters send the same
+signature for the same question. Decoding happens here (:func:`prepare`); the bytes sent come from
 :mod:`~forethought.server.encoding`; verdicts from the scenario's runtime.
 """
 
@@ -33,6 +34,7 @@ from forethought.server.errors import (
 )
 from forethought.server.registry import ScenarioRegistry
 from forethought.server.runtime import ScenarioRuntime
+from forethought.server.signing import ReplySigner
 from forethought.server.simulator_runtime import SimulatorRuntime
 from forethought_client.wire import (
     BOARDS_MEDIA_TYPE,
@@ -71,13 +73,16 @@ def answer(
     *,
     client: str,
     admission: Admission,
+    verdicts: str | None = None,
+    signer: ReplySigner | None = None,
 ) -> Reply | Pending:
     """Answer one query: the reply now, or the :data:`Pending` work that makes it.
 
     A single query whose exact bytes were answered from the graph before comes from the reply
     cache without being parsed. Every reply, now or pending, is counted in the metrics. Pending
     work is admitted for ``client`` by ``admission`` before it is returned; run it exactly once
-    (it releases its ticket).
+    (it releases its ticket). With a ``signer``, every reply is signed for this question and the
+    ``verdicts`` digest the adapter names with it (a cached reply keeps its signature).
 
     Raises:
         UnknownScenarioError, UnknownOperationError, UnsupportedEncodingError,
@@ -89,12 +94,16 @@ def answer(
     generation = replies.generation  # read before answering: a reply is kept only if it held
     seen = replies.get(scenario, operation, media_type, body)
     if seen is not None:
+        if signer is not None:
+            seen = signer.signed(scenario, operation, body, seen, verdicts)
         return _counted(registry, scenario, seen)
     limit = registry.settings.max_body_bytes
     if len(body) > limit:
         raise PayloadTooLargeError(f"the body is over the limit of {limit} bytes")
 
     def done(reply: Reply) -> Reply:
+        if signer is not None:  # before the cache keeps it: a hit is sent signed as it is
+            reply = signer.sign(scenario, operation, body, reply, verdicts)
         if operation in SINGLE_OPERATIONS:
             replies.put(scenario, operation, media_type, body, reply, generation)
         return _counted(registry, scenario, reply)

@@ -43,6 +43,7 @@ STATUS: dict[str, int] = {
     "graph_build": 422,
     "configuration": 422,
     "scenario_not_ready": 503,
+    "scenario_failed": 409,
     "too_many_connections": 503,
     "artifact": 500,
     "artifact_format": 500,

@@ -21,7 +21,12 @@ from forethought.errors import ConfigurationError, ForethoughtError, InvalidInpu
 from forethought.graph.build import BuildConfig, build_graph
 from forethought.oracle import Oracle
 from forethought.server.cache import LRU, GraphCache, ReplyCache, graph_key
-from forethought.server.errors import ScenarioExistsError, ScenarioNotReadyError, UnknownScenarioError
+from forethought.server.errors import (
+    ScenarioExistsError,
+    ScenarioFailedError,
+    ScenarioNotReadyError,
+    UnknownScenarioError,
+)
 from forethought.server.jobs import BuildJobs, JobProgress
 from forethought.server.metrics import ServiceMetrics
 from forethought.server.runtime import ScenarioRuntime
@@ -392,16 +397,18 @@ class ScenarioRegistry:
 
         Raises:
             UnknownScenarioError: no such scenario.
-            ScenarioNotReadyError: its graph is still being built, or its build failed.
+            ScenarioNotReadyError: its graph is still being built.
+            ScenarioFailedError: its build failed.
         """
         entry = self.entry(name)
         key = entry.runtime_key
         runtime = self.cached_runtime(entry)
         if runtime is not None:
             return runtime
+        if entry.status == "failed":  # a 4xx: nothing to wait for, the query is not retried
+            raise ScenarioFailedError(f"scenario {name!r} failed to build: {entry.error}")
         if entry.status != "ready" or key is None:
-            why = "is still being built" if entry.status == "loading" else f"failed to build: {entry.error}"
-            raise ScenarioNotReadyError(f"scenario {name!r} {why}")
+            raise ScenarioNotReadyError(f"scenario {name!r} is still being built")
         with entry.lock:
             runtime = self._runtimes.get(key)
             if runtime is None:

@@ -28,7 +28,7 @@ from pydantic_settings import (
 )
 
 from forethought.errors import ConfigurationError
-from forethought_client.wire import KEY_PREFIX
+from forethought_client.wire import KEY_PREFIX, SIGNATURE_KEY_ID_PATTERN
 
 ENV_PREFIX = "FORETHOUGHT_"
 SETTINGS_FILE_VARIABLE = "FORETHOUGHT_SETTINGS_FILE"
@@ -131,6 +131,13 @@ class ServiceSettings(BaseSettings):
     """Open HTTP connections; a connection beyond gets a 503 problem (``Retry-After: 1``)."""
     admin_token: SecretStr | None = None
     """Bearer token of the admin API; without one, admin operations are refused (403)."""
+    query_api_keys: list[SecretStr] = Field(default_factory=list)
+    """Secrets a query over HTTP must present as ``Authorization: Bearer <key>`` (JSON list in the
+    environment); empty: queries are open. Admin operations take the admin token instead."""
+    signing_key_file: Path | None = None
+    """A PEM Ed25519 private key: every query reply is signed with it (docs: Verified answers)."""
+    signing_key_id: str = "forethought"
+    """The id clients know the signing key's public half by (lower case; no ``:`` or ``;``)."""
     replica_id: str = Field(default_factory=default_replica_id)
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Literal["text", "json"] = "text"
@@ -174,6 +181,29 @@ class ServiceSettings(BaseSettings):
     def _replica(cls, value: str) -> str:
         if not _KEY_CHUNK.match(value):
             raise ValueError(f"expected letters, digits, '.', '_' or '-', got {value!r}")
+        return value
+
+    @field_validator("signing_key_id")
+    @classmethod
+    def _key_id(cls, value: str) -> str:
+        if not re.match(SIGNATURE_KEY_ID_PATTERN, value):
+            raise ValueError(f"expected lower-case letters, digits, '.', '_' or '-', got {value!r}")
+        return value
+
+    @field_validator("signing_key_file")
+    @classmethod
+    def _key_file(cls, value: Path | None) -> Path | None:
+        if value is not None and not value.is_file():
+            raise ValueError(f"no such file: {value}")
+        return value
+
+    @field_validator("query_api_keys")
+    @classmethod
+    def _api_keys(cls, value: list[SecretStr]) -> list[SecretStr]:
+        for secret in value:
+            key = secret.get_secret_value()
+            if not 16 <= len(key) <= 512 or not key.isascii() or not key.isprintable() or " " in key:
+                raise ValueError("expected API keys of 16 to 512 printable ASCII characters without spaces")
         return value
 
     @field_validator("scenario_files")

@@ -10,12 +10,17 @@ Keys (``<prefix>`` is ``forethought/v1`` by default)::
     <prefix>/<scenario>/description          (no payload)                    -> ScenarioDescription
     <prefix>/scenarios                       (no payload)                    -> ScenarioList
     <prefix>/replicas/<replica id>           liveliness token of each ready replica
+    <prefix>/@<replica id>/<scenario>/<op>   the same operations, asked of this replica only
 
-One queryable on ``<prefix>/**``, declared *complete* (with the replica's liveliness token)
-once every configured scenario is ready or has failed: a scenario whose build failed answers
+One queryable on ``<prefix>/**`` and one on ``<prefix>/@<replica id>/**`` (``wire.replica_prefix``:
+a verbatim chunk, so no wildcard query reaches it), both declared *complete* (with the replica's
+liveliness token) once every configured scenario is ready or has failed. The plain keys go to
+whichever replica the router picks; clients that know the replicas from their tokens spread
+their queries over the replica-addressed keys (``ZenohTransport``). a scenario whose build failed answers
 ``scenario_not_ready`` and never holds the others back. Every reply carries the replica id as its
 attachment, and a query reply also the digest of the verdicts that answered it
-(``b"<replica id>;verdicts=<digest>"``, see ``wire.reply_attachment``, ``wire.parse_reply_attachment``).
+(``b"<replica id>;verdicts=<digest>"``, see ``wire.reply_attachment``, ``wire.parse_reply_attachment``),
+and with a signing key configured the reply's signature (``;sig=<key id>:<hex>``).
 Errors are ``reply_err`` with the HTTP adapter's problem body (``application/problem+json``).
 
 The callback stays short: the query path (:func:`~forethought.server.operations.answer`) answers
@@ -44,6 +49,7 @@ from forethought.server.operations import Pending, answer
 from forethought.server.problems import problem_bytes, problem_for
 from forethought.server.registry import ScenarioRegistry
 from forethought.server.settings import ServiceSettings
+from forethought.server.signing import ReplySigner, load_signer
 from forethought.server.verdicts_digest import verdicts_digest
 from forethought_client.transports.zenoh import prefer_compact_runtime
 from forethought_client.wire import (
@@ -54,6 +60,7 @@ from forethought_client.wire import (
     PROBLEM_MEDIA_TYPE,
     ScenarioList,
     liveliness_key,
+    replica_prefix,
     reply_attachment,
 )
 
@@ -110,6 +117,14 @@ def _client(query: zenoh.Query) -> str:
     return f"zenoh:{source.source_id}" if source is not None else "zenoh"
 
 
+def _signed(attachment: bytes, reply: Reply) -> bytes:
+    """A query reply's attachment with the reply's signature as its ``sig`` field (if signed):
+    ``wire.reply_attachment(replica, digest, signature)``, from the cached first part."""
+    if reply.signature is None:
+        return attachment
+    return attachment + b";sig=" + reply.signature.encode()
+
+
 def _metric_name(operation: str) -> str:
     return operation.replace("-", "_").replace("/", "_")
 
@@ -122,6 +137,7 @@ class ZenohAdapter:
         metrics: where requests are counted.
         workers: threads for answers that expand states.
         admission: the per-client limits (default: this adapter's own, from the settings).
+        signer: signs every query reply (default: the settings' signing key, if any).
     """
 
     def __init__(
@@ -130,18 +146,22 @@ class ZenohAdapter:
         metrics: ServiceMetrics,
         workers: int = 2,
         admission: Admission | None = None,
+        signer: ReplySigner | None = None,
     ) -> None:
         self.registry = registry
         self.metrics = metrics
         self.settings = registry.settings
         self.admission = admission or Admission(self.settings)
+        self.signer = signer if signer is not None else load_signer(self.settings)
         self.prefix = self.settings.zenoh_prefix
+        self._addressed_head = replica_prefix(self.settings.replica_id, self.prefix) + "/"
         self._attachment = reply_attachment(self.settings.replica_id)
         self._attachments: dict[str, bytes] = {}  # verdicts digest -> a query reply's attachment
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="forethought-zenoh")
         self._lock = threading.Lock()
         self._session: zenoh.Session | None = None
         self._queryable: Any = None
+        self._addressed: Any = None  # the queryable on this replica's own keys
         self._token: Any = None
         self._closed = False
         self._observers = {
@@ -171,6 +191,9 @@ class ZenohAdapter:
             self._queryable = self._session.declare_queryable(
                 f"{self.prefix}/**", self._on_query, complete=True
             )
+            self._addressed = self._session.declare_queryable(
+                self._addressed_head + "**", self._on_query, complete=True
+            )
             token_key = liveliness_key(self.settings.replica_id, self.prefix)
             self._token = self._session.liveliness().declare_token(token_key)
         log.info("zenoh queryable on %s/**, liveliness token %s", self.prefix, token_key)
@@ -179,10 +202,12 @@ class ZenohAdapter:
         """Stop taking queries, let in-flight ones finish (``zenoh_drain_seconds``), close."""
         with self._lock:
             self._closed = True
-            token, queryable = self._token, self._queryable
-            self._token = self._queryable = None
+            token, queryable, addressed = self._token, self._queryable, self._addressed
+            self._token = self._queryable = self._addressed = None
         if token is not None:
             token.undeclare()
+        if addressed is not None:
+            addressed.undeclare()
         if queryable is not None:
             queryable.undeclare()
             time.sleep(self.settings.zenoh_drain_seconds)
@@ -192,7 +217,14 @@ class ZenohAdapter:
             self._session = None
 
     # -- the callback ------------------------------------------------------------------------------
+    def _plain_key(self, key: str) -> str:
+        """``key`` without this replica's ``@<replica id>/`` chunk (the key any replica answers)."""
+        if key.startswith(self._addressed_head):
+            return f"{self.prefix}/{key[len(self._addressed_head) :]}"
+        return key
+
     def _parse_key(self, key: str) -> tuple[str | None, str]:
+        key = self._plain_key(key)
         if "*" in key or "$" in key:
             raise BadKeyExpressionError(
                 f"{key!r}: wildcards are not queries; ask one key, e.g. {self.prefix}/<scenario>/safe-actions"
@@ -227,13 +259,15 @@ class ZenohAdapter:
             payload = query.payload
             body = payload.to_bytes() if payload is not None else b""
             encoding = str(query.encoding) if query.encoding is not None else None
-            attachment = self._attachment_of(verdicts_digest(self.registry, scenario))  # before
+            digest = verdicts_digest(self.registry, scenario)  # before the answer
+            attachment = self._attachment_of(digest)
             reply = answer(
                 self.registry, scenario, operation, body, encoding,
-                client=_client(query), admission=self.admission,
+                client=_client(query), admission=self.admission, verdicts=digest, signer=self.signer,
             )  # fmt: skip
             if isinstance(reply, Reply):
-                self._reply(query, reply.payload, reply.media_type, operation, started, attachment)
+                signed = _signed(attachment, reply)
+                self._reply(query, reply.payload, reply.media_type, operation, started, signed)
             else:  # expands states or rebuilds the scenario: off zenoh's thread
                 self._pool.submit(self._finish, query, reply, operation, started, attachment)
         except Exception as exc:  # every error goes back to the caller as a problem
@@ -244,7 +278,8 @@ class ZenohAdapter:
     ) -> None:
         try:
             reply = pending()
-            self._reply(query, reply.payload, reply.media_type, operation, started, attachment)
+            signed = _signed(attachment, reply)
+            self._reply(query, reply.payload, reply.media_type, operation, started, signed)
         except Exception as exc:
             self._reply_error(query, exc, operation, started)
 
@@ -272,7 +307,7 @@ class ZenohAdapter:
         code: str | None,
         request_id: str,
     ) -> None:
-        key = str(query.key_expr)
+        key = self._plain_key(str(query.key_expr))
         rest = key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else ""
         scenario = rest.partition("/")[0] if operation not in ("scenarios", "unmatched") else None
         request_event(request_id, "zenoh", operation, scenario or None, status, started, code)
