@@ -70,3 +70,21 @@ def test_prefer_compact_runtime_sets_only_an_absent_variable(monkeypatch: pytest
     monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 3))")
     prefer_compact_runtime()
     assert os.environ["ZENOH_RUNTIME"] == "(app: (worker_threads: 3))"
+
+
+# A client left open (as a learner's worker often leaves it) while replicas are watched.
+_LEFT_OPEN = """
+import sys
+from forethought_client import Client
+client = Client.zenoh([sys.argv[1]], timeout=5.0)
+print(len(client.scenarios().scenarios))
+"""
+
+
+def test_a_process_that_never_closes_its_zenoh_client_still_exits(service: LocalService) -> None:
+    """The replicas' liveliness subscriber must not hold a Python thread that blocks exit."""
+    done = subprocess.run(
+        [sys.executable, "-c", _LEFT_OPEN, service.endpoint], capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert int(done.stdout.strip()) >= 1

@@ -294,7 +294,12 @@ class ZenohTransport:
             return
         tokens = liveliness_key("*", self.prefix)
         try:
-            self._watch = session.liveliness().declare_subscriber(tokens, self._on_token, history=True)
+            # Run on zenoh's own thread (indirect=False): a plain Python callback gets a
+            # non-daemon Python thread of its own, which keeps a process that never closed its
+            # client from exiting (the interpreter waits for it at shutdown, before atexit).
+            # _on_token only updates a set under a lock, so it cannot stall that thread.
+            handler = self._zenoh.handlers.Callback(self._on_token, indirect=False)
+            self._watch = session.liveliness().declare_subscriber(tokens, handler, history=True)
         except self._zenoh.ZError:  # the queries still go, on the plain key
             self._watch = None
 
