@@ -189,8 +189,10 @@ def test_http_and_zenoh_give_the_same_verdicts(live: tuple[str, str]) -> None:
         wired = httpx.post(f"{url}/v1/scenarios/car-racing/safe-actions", content=body,
                            headers={"content-type": "application/json"}).json()  # fmt: skip
         assert problem["code"] == wired["code"] == "track_mismatch"
-        assert {k: v for k, v in problem.items() if k != "instance"} == {
-            k: v for k, v in wired.items() if k != "instance"
+        per_request = ("instance", "request_id")  # where it was asked, and the request's own id
+        assert problem["request_id"] != wired["request_id"]
+        assert {k: v for k, v in problem.items() if k not in per_request} == {
+            k: v for k, v in wired.items() if k not in per_request
         }
     finally:
         session.close()
