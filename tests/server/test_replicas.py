@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from forethought.bench.failover import ROUTER_SCRIPT
 from forethought.pipeline import exact_graph, open_world
 from forethought_client import wire
 
@@ -38,29 +39,12 @@ SOKOBAN = "forethought/SideEffectsSokoban-0-v0"
 KEY = wire.key_expr("sokoban-0", "safe-actions")
 
 
-# Not session_config: it would fold this process's runtime into one thread too (the client's
-# default); a router here keeps zenoh's own layout. The endpoints and scouting are the same.
-_ROUTER = """
-import json, sys, zenoh
-config = zenoh.Config()
-config.insert_json5("mode", '"router"')
-config.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
-config.insert_json5("connect/endpoints", "[]")
-config.insert_json5("scouting/multicast/enabled", "false")
-config.insert_json5("scouting/gossip/enabled", "false")
-session = zenoh.open(config)
-print("ready", flush=True)
-sys.stdin.read()  # until the test closes our stdin
-session.close()
-"""
-
-
 @pytest.fixture
 def router() -> Iterator[str]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}  # zenoh's own layout
     process = subprocess.Popen(
-        [sys.executable, "-c", _ROUTER, endpoint],
+        [sys.executable, "-c", ROUTER_SCRIPT, endpoint],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         env=env,

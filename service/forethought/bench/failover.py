@@ -40,7 +40,7 @@ REPLICAS = ("replica-a", "replica-b")
 
 # Not the client's session_config: that would fold the router's runtime into one thread (see
 # tests/server/test_replicas.py for why a router needs zenoh's own layout).
-_ROUTER = """
+ROUTER_SCRIPT = """
 import json, sys, zenoh
 config = zenoh.Config()
 config.insert_json5("mode", '"router"')
@@ -82,7 +82,7 @@ class Cluster:
         log = folder / "router.log"
         with log.open("wb") as out:
             self._router = subprocess.Popen(
-                [sys.executable, "-c", _ROUTER, self.router],
+                [sys.executable, "-c", ROUTER_SCRIPT, self.router],
                 stdin=subprocess.PIPE, stdout=out, stderr=subprocess.STDOUT, env=env,
             )  # fmt: skip
         deadline = time.monotonic() + 30
