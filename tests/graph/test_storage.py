@@ -71,3 +71,18 @@ def test_other_format_is_refused(tmp_path: Path, level2: ImaginedGraph) -> None:
     (folder / "meta.json").write_text(json.dumps({**meta, "format": "something/9"}))
     with pytest.raises(ArtifactFormatError, match="expected format"):
         ImaginedGraph.open(folder)
+
+
+@pytest.mark.parametrize("name", ["g.npz", "g"])
+def test_writers_of_one_graph_at_once_each_leave_it_whole(
+    tmp_path: Path, level2: ImaginedGraph, name: str
+) -> None:
+    # Two threads of one process (or two containers' processes, each pid 1, on one volume) may
+    # save the same cache key at once: neither may trip over the other's temporary files.
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(4) as pool:
+        written = list(pool.map(lambda _: level2.save(tmp_path / name), range(8)))
+    assert set(written) == {tmp_path / name}
+    assert ImaginedGraph.load(tmp_path / name).digest() == level2.digest()
+    assert [p.name for p in tmp_path.iterdir()] == [name]  # no temporary file left behind

@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import shutil
+import uuid
 import zipfile
 from dataclasses import dataclass, field
 from enum import IntFlag
@@ -207,7 +208,7 @@ class ImaginedGraph:
             return self.save_folder(target)
         target.parent.mkdir(parents=True, exist_ok=True)
         meta = json.dumps({"format": _FORMAT, "digest": self.digest(), "info": self.info})
-        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp.npz")
+        tmp = target.with_name(f".{target.name}.{_writer()}.tmp.npz")
         arrays: dict[str, Any] = {
             "meta": np.frombuffer(meta.encode(), dtype=np.uint8),
             "boards": np.asarray(self.boards),
@@ -225,7 +226,7 @@ class ImaginedGraph:
         index) and ``meta.json``, written beside the target and renamed into place."""
         target = Path(path)
         target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+        tmp = target.with_name(f".{target.name}.{_writer()}.tmp")
         if tmp.exists():
             shutil.rmtree(tmp)
         tmp.mkdir()
@@ -241,7 +242,7 @@ class ImaginedGraph:
             "info": self.info,
         }
         (tmp / "meta.json").write_text(json.dumps(meta))
-        old = target.with_name(f".{target.name}.{os.getpid()}.old")
+        old = target.with_name(f".{target.name}.{_writer()}.old")
         if target.exists():
             os.replace(target, old)
         os.replace(tmp, target)
@@ -389,3 +390,9 @@ def _check_declared_size(what: str, stream: IO[bytes], size: int) -> None:
         raise ArtifactFormatError(
             f"{what}: declares {shape} {dtype} ({declared} bytes), the file holds {size - stream.tell()}"
         )
+
+
+def _writer() -> str:
+    """A name part no other writer uses at once: not the process id alone, since two threads of a
+    process, or two containers' processes (each pid 1) on one volume, may write the same graph."""
+    return f"{os.getpid()}-{uuid.uuid4().hex[:12]}"

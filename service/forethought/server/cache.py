@@ -19,6 +19,7 @@ import logging
 import os
 import shutil
 import threading
+import uuid
 from collections import OrderedDict
 from collections.abc import Callable
 from contextlib import suppress
@@ -192,7 +193,7 @@ class GraphCache:
         """Serve the graph already built in the folder ``source`` under ``key`` (files hard-linked
         where the file system allows, else copied; the digest is checked when it is loaded)."""
         target = self.folder_path(key)
-        tmp = target.with_name(f".{target.name}.{os.getpid()}.adopt")
+        tmp = target.with_name(f".{target.name}.{os.getpid()}-{uuid.uuid4().hex[:12]}.adopt")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         for item in source.iterdir():
