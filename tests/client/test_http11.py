@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from forethought_client import ProtocolError
+from forethought_client import ProtocolError, ServiceUnavailableError
 from forethought_client.transports._http11 import ResponseParser
 
 HEAD = b"HTTP/1.1 200 OK\r\ndate: x\r\nserver: uvicorn\r\ncontent-type: application/json; charset=utf-8\r\n"
@@ -78,10 +78,10 @@ def test_malformed_answers_are_protocol_errors(data: bytes, message: str) -> Non
 
 
 def test_eof_before_or_during_a_response() -> None:
-    with pytest.raises(ProtocolError, match="closed before a response"):
+    with pytest.raises(ServiceUnavailableError, match="closed before a response"):
         ResponseParser().feed_eof()
     parser = ResponseParser()
     parser.feed(b"HTTP/1.1 200 OK\r\ncontent-length: 10\r\n\r\nabc")
     assert parser.started
-    with pytest.raises(ProtocolError, match="in the middle of a response"):
+    with pytest.raises(ServiceUnavailableError, match="in the middle of a response"):
         parser.feed_eof()

@@ -16,11 +16,11 @@ from forethought_client import (
     AsyncHTTPTransport,
     HTTPTransport,
     InvalidInputError,
-    ProtocolError,
     QueryTimeoutError,
     Request,
     ServiceUnavailableError,
 )
+from forethought_client.resilience import is_retryable
 from forethought_client.transports.http import http_target
 
 OK = b"HTTP/1.1 200 OK\r\ncontent-type: application/json\r\ncontent-length: 2\r\n\r\n{}"
@@ -170,8 +170,9 @@ def test_a_closed_port_is_unavailable() -> None:
 def test_a_server_that_hangs_up_mid_answer(server_factory: Callable[..., ScriptedServer]) -> None:
     server = server_factory(lambda n: b"HTTP/1.1 200 OK\r\ncontent-length: 100\r\n\r\nabc", hang_up=True)
     transport = HTTPTransport(f"http://127.0.0.1:{server.port}")
-    with pytest.raises(ProtocolError, match="in the middle of a response"):
+    with pytest.raises(ServiceUnavailableError, match="in the middle of a response") as caught:
         transport.handle(REQUEST, 0.5)
+    assert is_retryable(caught.value)  # no answer came: the client's retry sends it again
 
 
 @pytest.mark.parametrize(

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from forethought_client.errors import ProtocolError
+from forethought_client.errors import ProtocolError, ServiceUnavailableError
 from forethought_client.wire import SIGNATURE_HEADER, VERDICTS_DIGEST_HEADER
 
 MAX_HEAD_BYTES = 64 * 1024
@@ -127,12 +127,14 @@ class ResponseParser:
         """The peer closed the connection: the response if that completes it.
 
         Raises:
-            ProtocolError: the response was cut short.
+            ServiceUnavailableError: the response was cut short: no answer came, as when the
+                service (or a replica behind a proxy) died mid-answer, so the query may be sent
+                again (queries are pure functions of the graph).
         """
         if self._head is not None and self._until_close:
             status, media_type, _ = self._head
             return HTTPResponse(status, media_type, bytes(self._buffer), False, self._digest, self._signature)
-        raise ProtocolError(
+        raise ServiceUnavailableError(
             "the connection closed in the middle of a response"
             if self.started
             else "the connection closed before a response"
