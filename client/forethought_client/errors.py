@@ -64,6 +64,18 @@ class ForethoughtError(Exception):
     def __str__(self) -> str:
         return self.message
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Pickled whole, whatever a subclass's __init__ takes: the service's expansion worker
+        # sends its typed errors back to the service's process.
+        return (_restored, (type(self), self.args, self.__dict__))
+
+
+def _restored(cls: type[ForethoughtError], args: tuple[Any, ...], state: dict[str, Any]) -> ForethoughtError:
+    error = cls.__new__(cls)
+    error.args = args
+    error.__dict__.update(state)
+    return error
+
 
 class InvalidInputError(ForethoughtError, ValueError):
     """A caller gave input that does not fit; ``field``, ``expected`` and ``received`` say how."""

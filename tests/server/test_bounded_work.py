@@ -286,14 +286,21 @@ def one_at_a_time(make_settings: Callable[..., ServiceSettings]) -> FastAPI:
     return app
 
 
+def expansions_held(app: FastAPI) -> threading.Lock:
+    """The lock of the service's expansion worker: held, a query that expands waits for it."""
+    worker = app.state.registry.expansions
+    assert worker is not None  # the default: expansions in a worker process
+    return worker._lock
+
+
 def test_http_a_second_expanding_query_in_progress_gets_429_with_retry_after(one_at_a_time: FastAPI) -> None:
     first, second = unreachable_boards()[:2]
     with served(one_at_a_time) as url, ThreadPoolExecutor(1) as pool:
         admission: Admission = one_at_a_time.state.admission
         runtime = sokoban_runtime(one_at_a_time)
         safe_actions = f"{url}/v1/scenarios/sokoban-0/safe-actions"
-        # The expansion lock held: the first query waits in the thread pool, in progress.
-        with runtime._expand_lock:
+        # The expansion worker held: the first query waits in the thread pool, in progress.
+        with expansions_held(one_at_a_time):
             held: Future[httpx.Response] = pool.submit(
                 httpx.post, safe_actions, json={"board": first.tolist()}, timeout=60
             )
@@ -333,7 +340,7 @@ def test_zenoh_a_second_expanding_query_in_progress_gets_the_same_problem(one_at
             while not zenoh_ask(session, key, start)[0]:  # the queryable is declared once ready
                 assert time.monotonic() < deadline
                 time.sleep(0.1)
-            with runtime._expand_lock:
+            with expansions_held(one_at_a_time):
                 held = pool.submit(zenoh_ask, session, key, json.dumps({"board": first.tolist()}).encode())
                 wait_pending(admission, "zenoh", 1)  # queriers that send no source id share one
                 ok, body = zenoh_ask(session, key, json.dumps({"board": second.tolist()}).encode())

@@ -21,6 +21,7 @@ The states queried are the scenario's reachable states that its graph holds.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing
 import os
@@ -233,10 +234,23 @@ def _client_worker(job: tuple[str, int | str, list[bytes], int]) -> tuple[list[f
 
 
 def process_cpu_seconds(pid: int) -> float:
-    """User plus system CPU seconds of process ``pid`` so far, every thread's (``/proc/<pid>/stat``)."""
+    """User plus system CPU seconds so far of process ``pid`` and of its live children and theirs
+    (the service's expansion worker), every thread's (``/proc/<pid>/stat``)."""
     with open(f"/proc/{pid}/stat", "rb") as stat:
         fields = stat.read().rsplit(b")", 1)[1].split()  # after the command name, which may hold spaces
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)
+    seconds = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)
+    for child in _children(pid):
+        with contextlib.suppress(OSError):  # it exited in between
+            seconds += process_cpu_seconds(child)
+    return seconds
+
+
+def _children(pid: int) -> list[int]:
+    children: list[int] = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        with contextlib.suppress(OSError):
+            children += [int(c) for c in (task / "children").read_text().split()]
+    return children
 
 
 def _flood_worker(port: int, requests: list[bytes], barrier: Any, done: Any, results: Any) -> None:
@@ -287,12 +301,13 @@ def bounded_work(
 ) -> dict[str, Any]:
     """The bounded-work phase (service process ``pid``, HTTP ``port``).
 
-    First one batch of ``batch_size`` random boards (none in the graph) alone: the service's CPU
-    seconds for it. Then ``rounds`` rounds of: ``parallel`` such batches sent at once from as many
-    processes while one client sends single queries (graph states) until they are answered
-    ("loaded"), then single queries for ``quiet_seconds`` ("quiet", while the client's expansion
-    bucket refills). Quiet and loaded latencies are pooled over the rounds, so a drift of the
-    machine's load reaches both."""
+    First one random board alone (the first query that expands: the expansion worker's first use
+    of the scenario), then one batch of ``batch_size`` random boards (none in the graph) alone:
+    the service's CPU seconds for it, its expansion worker's included. Then ``rounds`` rounds of:
+    ``parallel`` such batches sent at once from as many processes while one client sends single
+    queries (graph states) until they are answered ("loaded"), then single queries for
+    ``quiet_seconds`` ("quiet", while the client's expansion bucket refills). Quiet and loaded
+    latencies are pooled over the rounds, so a drift of the machine's load reaches both."""
     from forethought_client.wire import BOARDS_MEDIA_TYPE, decode_masks, encode_boards
 
     rng = np.random.default_rng(22)
@@ -319,6 +334,14 @@ def bounded_work(
         return [ask() for _ in iter(lambda: time.perf_counter() < deadline, False)]
 
     quiet_window(1.0)  # warm-up
+    # The first query that expands pays for the expansion worker's first use of the scenario (its
+    # runtime sent across, torch's first forwards): measured apart, not in the line below.
+    boards = rng.integers(0, n_cells, (1, *shape), dtype=np.uint8)
+    cpu0, t0 = process_cpu_seconds(pid), time.perf_counter()
+    status, body = client.request(post_request(batch_path, encode_boards(boards), BOARDS_MEDIA_TYPE, port))
+    first = {"cpu_s": process_cpu_seconds(pid) - cpu0, "wall_s": time.perf_counter() - t0}
+    if status != 200:
+        raise RuntimeError(f"bounded work: a batch of 1 got {status}: {body[:200]!r}")
     request = off_graph_batch()
     cpu0, t0 = process_cpu_seconds(pid), time.perf_counter()
     status, body = client.request(request)
@@ -366,6 +389,7 @@ def bounded_work(
     }
     return {
         "batch_size": batch_size,
+        "first": first,
         "one": one,
         "parallel": parallel,
         "rounds": rounds,
@@ -796,6 +820,11 @@ def format_table(report: dict[str, Any]) -> str:
     if bounded is not None:
         one = bounded["one"]
         lines.append(f"{'':34} {'CPU s':>9} {'wall s':>9} {'expanded':>9}  unknown (none safe)")
+        first = bounded["first"]
+        lines.append(
+            f"HTTP  first query that expands      {first['cpu_s']:9.2f} {first['wall_s']:9.2f}"
+            "  (1 board: the worker's first use of the scenario)"
+        )
         lines.append(
             f"HTTP  batch {bounded['batch_size']} off-graph, binary {one['cpu_s']:9.2f} {one['wall_s']:9.2f} "
             f"{one['expanded']:9d}  {one['unknown']} "

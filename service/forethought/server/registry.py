@@ -27,6 +27,7 @@ from forethought.server.errors import (
     ScenarioNotReadyError,
     UnknownScenarioError,
 )
+from forethought.server.expansion_worker import ExpansionWorker
 from forethought.server.jobs import BuildJobs, JobProgress
 from forethought.server.metrics import ServiceMetrics
 from forethought.server.runtime import ScenarioRuntime
@@ -128,6 +129,12 @@ class ScenarioRegistry:
         """Changes whenever a scenario is registered, replaced, rebuilt or removed."""
         self.replies = ReplyCache(lambda: self.generation, settings.answer_cache_size)
         """Replies to repeated single queries, shared by both adapters."""
+        self.expansions = (
+            ExpansionWorker(settings.expansion_process_nice, settings.graph_cache_size)
+            if settings.expansion_process
+            else None
+        )
+        """Where queries expand states outside a graph (None: in the caller's thread)."""
 
     # -- start-up --------------------------------------------------------------------------------
     def validate_configuration(self) -> list[ScenarioSpec]:
@@ -149,6 +156,8 @@ class ScenarioRegistry:
         :attr:`ready_event` is set once every one of them is ready (it stays unset if one fails).
         """
         specs = self.validate_configuration()
+        if self.expansions is not None:  # so that the first query to expand does not wait for its start
+            self.on_settled(self.expansions.start)
         # Named before the jobs start: a job that finishes at once checks readiness against it.
         self._configured = [s.name for s in specs]
         self._registering = True  # until every entry exists, a finished job cannot mean "all ready"
@@ -481,6 +490,8 @@ class ScenarioRegistry:
 
     def close(self) -> None:
         self.jobs.shutdown()
+        if self.expansions is not None:
+            self.expansions.close()
 
 
 def _runtime_key(runtime: ScenarioRuntime) -> str:

@@ -110,6 +110,12 @@ class ServiceSettings(BaseSettings):
     """Nodes one request's on-demand expansions may imagine; past it, states answer ``unknown``."""
     expansion_budget_seconds: Annotated[float, Field(ge=0.0, le=600.0)] = 0.25
     """Seconds one request's on-demand expansions may take (0: never expand on demand)."""
+    expansion_process: bool = True
+    """Expand states outside the graph in a worker process of their own (started once the
+    scenarios have settled), so that expansions never hold the GIL that the adapters answer with;
+    false: in the adapters' thread pools (docs/service.md: Bounded work)."""
+    expansion_process_nice: Annotated[int, Field(ge=0, le=19)] = 10
+    """How much lower the worker's CPU priority is than the service's (``nice``)."""
     client_expansion_seconds: Annotated[float, Field(ge=0.0, le=3600.0)] = 1.0
     """Each client's bucket of expansion seconds (HTTP: the peer's host; zenoh: the querier's
     source id, or one shared bucket for queriers that send none); a request draws on it."""
