@@ -55,6 +55,7 @@ from forethought.server.logs import new_request_id, request_event
 from forethought.server.metrics import CONTENT_TYPE, ServiceMetrics
 from forethought.server.operations import answer, media_kind
 from forethought.server.problems import problem_bytes, problem_for, problem_for_code, problem_from_validation
+from forethought.server.registration_store import SharedRegistrations, open_shared_registrations
 from forethought.server.registry import ScenarioRegistry
 from forethought.server.settings import ServiceSettings, get_settings
 from forethought.server.signing import load_signer
@@ -647,7 +648,8 @@ async def register_scenario(
     body = await request.body()
     media_kind(request.headers.get("content-type"), binary_ok=False)
     spec = ScenarioSpec.model_validate_json(body)
-    job = await run_in_threadpool(registry.register, spec, replace)
+    shared: SharedRegistrations | None = request.app.state.registrations
+    job = await run_in_threadpool((shared or registry).register, spec, replace)
     return Response(
         job.model_dump_json(),
         status_code=202,
@@ -662,9 +664,10 @@ async def register_scenario(
     status_code=204,
     responses=_answers(None, 401, 403, 404, 422, status=204),
 )
-def remove_scenario(scenario: RetiredScenarioName, registry: RegistryDep) -> Response:
+def remove_scenario(scenario: RetiredScenarioName, request: Request, registry: RegistryDep) -> Response:
     """Forget a scenario (its cached graph stays on disk: it is derived data)."""
-    registry.remove(scenario)
+    shared: SharedRegistrations | None = request.app.state.registrations
+    (shared or registry).remove(scenario)
     return Response(status_code=204)
 
 
@@ -698,12 +701,18 @@ def create_app(settings: ServiceSettings | None = None, *, serve_zenoh: bool | N
         app.state.metrics = metrics
         app.state.registry = registry
         registry.start()
+        shared = open_shared_registrations(registry)  # after the configured scenarios
+        app.state.registrations = shared
         adapter = None
         if zenoh_on:
             from forethought.server.zenoh_adapter import ZenohAdapter
 
             adapter = ZenohAdapter(  # one set of limits, one signing key
-                registry, metrics, admission=app.state.admission, signer=app.state.signer
+                registry,
+                metrics,
+                admission=app.state.admission,
+                signer=app.state.signer,
+                registrations=shared,
             )
             adapter.open()
         try:
@@ -711,6 +720,8 @@ def create_app(settings: ServiceSettings | None = None, *, serve_zenoh: bool | N
         finally:
             if adapter is not None:
                 await run_in_threadpool(adapter.close)
+            if shared is not None:
+                await run_in_threadpool(shared.close)
             registry.close()
 
     app = FastAPI(
@@ -723,6 +734,7 @@ def create_app(settings: ServiceSettings | None = None, *, serve_zenoh: bool | N
         generate_unique_id_function=lambda route: route.name,
     )
     app.state.settings = resolved
+    app.state.registrations = None  # SharedRegistrations, when registrations_dir is set
     app.state.admission = Admission(resolved)
     app.state.signer = load_signer(resolved)  # a bad key file stops the start-up here
     app.state.api_keys = api_key_digests(resolved)

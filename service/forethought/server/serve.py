@@ -119,6 +119,7 @@ def _serve_http(settings: ServiceSettings) -> int:
 
 def _serve_zenoh(settings: ServiceSettings) -> int:
     from forethought.server.metrics import ServiceMetrics
+    from forethought.server.registration_store import open_shared_registrations
     from forethought.server.registry import ScenarioRegistry
     from forethought.server.zenoh_adapter import ZenohAdapter
 
@@ -133,13 +134,16 @@ def _serve_zenoh(settings: ServiceSettings) -> int:
     metrics = ServiceMetrics()
     registry = ScenarioRegistry(settings, metrics)
     registry.start()
-    adapter = ZenohAdapter(registry, metrics)
+    shared = open_shared_registrations(registry)  # followed here; admin operations are HTTP's
+    adapter = ZenohAdapter(registry, metrics, registrations=shared)
     adapter.open()
     try:
         while not stop.wait(0.5):
             pass
     finally:
         adapter.close()
+        if shared is not None:
+            shared.close()
         registry.close()
     return 0
 

@@ -102,6 +102,13 @@ class ServiceSettings(BaseSettings):
     answer_cache_size: Annotated[int, Field(ge=0, le=10_000_000)] = 200_000
     """Encoded answers kept per scenario (bounded LRU)."""
     build_workers: Annotated[int, Field(ge=1, le=16)] = 1
+    registrations_dir: Path | None = None
+    """A folder every replica shares (a shared volume): admin registrations are stored there, one
+    file per scenario, and served by every replica that names it, one started later included
+    (docs/service.md: Shared admin registrations). None: a registration lives in the replica that
+    got it."""
+    registrations_rescan_seconds: Annotated[float, Field(gt=0.0, le=3600.0)] = 5.0
+    """How often a replica rereads ``registrations_dir`` (announcements over zenoh are only nudges)."""
 
     # -- limits and admin --
     max_body_bytes: Annotated[int, Field(ge=1024, le=1 << 30)] = 4 << 20
@@ -187,6 +194,8 @@ class ServiceSettings(BaseSettings):
     def _replica(cls, value: str) -> str:
         if not _KEY_CHUNK.match(value):
             raise ValueError(f"expected letters, digits, '.', '_' or '-', got {value!r}")
+        if value == "admin":  # <prefix>/@admin is the replicas' own channel, not a replica's key
+            raise ValueError("'admin' is reserved (the key <prefix>/@admin/registrations)")
         return value
 
     @field_validator("signing_key_id")
@@ -226,6 +235,13 @@ class ServiceSettings(BaseSettings):
         missing = [str(p) for p in value if not p.is_dir()]
         if missing:
             raise ValueError(f"no such folder: {', '.join(missing)}")
+        return value
+
+    @field_validator("registrations_dir")
+    @classmethod
+    def _registrations_folder(cls, value: Path | None) -> Path | None:
+        if value is not None and value.exists() and not value.is_dir():
+            raise ValueError(f"not a folder: {value}")
         return value
 
     @field_validator("zenoh_config_file")

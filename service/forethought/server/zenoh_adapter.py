@@ -11,6 +11,8 @@ Keys (``<prefix>`` is ``forethought/v1`` by default)::
     <prefix>/scenarios                       (no payload)                    -> ScenarioList
     <prefix>/replicas/<replica id>           liveliness token of each ready replica
     <prefix>/@<replica id>/<scenario>/<op>   the same operations, asked of this replica only
+    <prefix>/@admin/registrations            put by a replica after it stored an admin registration
+                                             or removal (``registration_store.Announcement``)
 
 One queryable on ``<prefix>/**`` and one on ``<prefix>/@<replica id>/**`` (``wire.replica_prefix``:
 a verbatim chunk, so no wildcard query reaches it), both declared *complete* (with the replica's
@@ -22,6 +24,10 @@ attachment, and a query reply also the digest of the verdicts that answered it
 (``b"<replica id>;verdicts=<digest>"``, see ``wire.reply_attachment``, ``wire.parse_reply_attachment``),
 and with a signing key configured the reply's signature (``;sig=<key id>:<hex>``).
 Errors are ``reply_err`` with the HTTP adapter's problem body (``application/problem+json``).
+
+``@admin`` is a verbatim chunk no scenario name (``[a-z0-9]...``) and no replica id (``admin`` is
+reserved) can be, so no query key and no wildcard reaches the announcements: with
+``registrations_dir`` set, each replica subscribes to them and rereads that scenario's file.
 
 The callback stays short: the query path (:func:`~forethought.server.operations.answer`) answers
 a state in the graph on zenoh's thread; anything that expands a state is handed to a small
@@ -47,6 +53,7 @@ from forethought.server.logs import new_request_id, request_event
 from forethought.server.metrics import ServiceMetrics
 from forethought.server.operations import Pending, answer
 from forethought.server.problems import problem_bytes, problem_for
+from forethought.server.registration_store import SharedRegistrations
 from forethought.server.registry import ScenarioRegistry
 from forethought.server.settings import ServiceSettings
 from forethought.server.signing import ReplySigner, load_signer
@@ -72,6 +79,8 @@ _ENCODINGS = {
     NEXT_MASKS_MEDIA_TYPE: zenoh.Encoding(NEXT_MASKS_MEDIA_TYPE),
 }
 _PROBLEM = zenoh.Encoding(PROBLEM_MEDIA_TYPE)
+REGISTRATIONS_CHUNK = "@admin/registrations"
+"""Under the prefix: where replicas announce the admin registrations they stored."""
 
 
 def session_config(
@@ -138,6 +147,7 @@ class ZenohAdapter:
         workers: threads for answers that expand states.
         admission: the per-client limits (default: this adapter's own, from the settings).
         signer: signs every query reply (default: the settings' signing key, if any).
+        registrations: the shared admin registrations, announced and followed here (if any).
     """
 
     def __init__(
@@ -147,6 +157,7 @@ class ZenohAdapter:
         workers: int = 2,
         admission: Admission | None = None,
         signer: ReplySigner | None = None,
+        registrations: SharedRegistrations | None = None,
     ) -> None:
         self.registry = registry
         self.metrics = metrics
@@ -164,6 +175,9 @@ class ZenohAdapter:
         self._addressed: Any = None  # the queryable on this replica's own keys
         self._token: Any = None
         self._closed = False
+        self.registrations = registrations
+        self._registrations_key = f"{self.prefix}/{REGISTRATIONS_CHUNK}"
+        self._announcements: Any = None  # the subscriber to other replicas' announcements
         self._observers = {
             op: metrics.observer("zenoh", _metric_name(op)) for op in (*OPERATIONS, "scenarios")
         }
@@ -178,7 +192,18 @@ class ZenohAdapter:
             self.settings.zenoh_listen if self.settings.zenoh_mode == "peer" else [],
             self.settings.zenoh_connect,
         )
+        if self.registrations is not None:
+            shared = self.registrations
+            self._announcements = self._session.declare_subscriber(
+                self._registrations_key, lambda sample: shared.nudge(sample.payload.to_bytes())
+            )
+            shared.announce_with(self._announce)
         self.registry.on_settled(self._declare)
+
+    def _announce(self, message: bytes) -> None:
+        session = self._session
+        if session is not None:
+            session.put(self._registrations_key, message)
 
     @property
     def declared(self) -> bool:
@@ -204,6 +229,11 @@ class ZenohAdapter:
             self._closed = True
             token, queryable, addressed = self._token, self._queryable, self._addressed
             self._token = self._queryable = self._addressed = None
+            announcements, self._announcements = self._announcements, None
+        if self.registrations is not None:
+            self.registrations.announce_with(None)
+        if announcements is not None:
+            announcements.undeclare()
         if token is not None:
             token.undeclare()
         if addressed is not None:
