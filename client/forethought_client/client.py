@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import re
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -552,12 +553,18 @@ class Client(_ClientBase):
         breaker: CircuitBreaker | Literal[False] | None = None,
         answer_cache: AnswerCache | Literal[False] | None = None,
         verify_keys: Mapping[str, VerifyKey] | None = None,
+        tls_root_ca: str | os.PathLike[str] | None = None,
+        tls_cert: str | os.PathLike[str] | None = None,
+        tls_key: str | os.PathLike[str] | None = None,
     ) -> Client:
         """A client whose queries are zenoh gets to the service at ``connect`` (needs the
-        ``zenoh`` extra)."""
+        ``zenoh`` extra); over ``tls/`` endpoints with ``tls_root_ca`` (and, for mutual TLS,
+        ``tls_cert`` and ``tls_key``: see :class:`~forethought_client.transports.zenoh.ZenohTransport`)."""
         from forethought_client.transports.zenoh import ZenohTransport
 
-        transport = ZenohTransport(connect, mode=mode, prefix=prefix)
+        transport = ZenohTransport(
+            connect, mode=mode, prefix=prefix, tls_root_ca=tls_root_ca, tls_cert=tls_cert, tls_key=tls_key
+        )
         return cls(
             transport=transport,
             timeout=timeout,

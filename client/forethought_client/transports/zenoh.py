@@ -17,6 +17,11 @@ known (the tokens not seen yet, or every one skipped) a query goes on the plain 
 picks. A query that no replica answered stays a failure (a transport error for the client's retry
 and failure policy).
 
+Over TLS (``tls/host:port`` endpoints) the session trusts ``tls_root_ca`` and, for a service that
+asks for mutual authentication, presents ``tls_cert`` and ``tls_key`` (:func:`tls_config`, zenoh's
+``transport/link/tls`` section); the service's access control knows a client by its certificate's
+common name (docs/service.md: zenoh over TLS and access control).
+
 Unless ``ZENOH_RUNTIME`` is set, the process's zenoh runtimes are folded into one worker thread
 (:data:`COMPACT_RUNTIME`, see :func:`prefer_compact_runtime`).
 """
@@ -30,6 +35,7 @@ import os
 import threading
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, Literal
 
 from forethought_client.errors import (
@@ -49,7 +55,14 @@ from forethought_client.wire import (
     replica_prefix,
 )
 
-__all__ = ["COMPACT_RUNTIME", "ReadyReplicas", "ZenohTransport", "prefer_compact_runtime", "session_config"]
+__all__ = [
+    "COMPACT_RUNTIME",
+    "ReadyReplicas",
+    "ZenohTransport",
+    "prefer_compact_runtime",
+    "session_config",
+    "tls_config",
+]
 
 #: zenoh's runtimes (application, network, accept, rx, tx) handed over to one worker thread.
 #: zenoh's default gives them threads of their own, so every query hops between threads twice
@@ -84,19 +97,79 @@ def _zenoh() -> Any:
 
 _KEYS_KEPT = 4096  # key expressions remembered (scenarios x operations; a bound)
 
+PathLike = str | os.PathLike[str]
+
+
+def _readable(field: str, value: PathLike) -> str:
+    path = Path(value)
+    if not path.is_file() or not os.access(path, os.R_OK):
+        raise InvalidInputError(field, "a readable PEM file", str(value))
+    return str(path)
+
+
+def tls_config(
+    root_ca: PathLike,
+    cert: PathLike | None = None,
+    key: PathLike | None = None,
+    *,
+    mtls: bool | None = None,
+) -> dict[str, Any]:
+    """zenoh's ``transport/link/tls`` section: trust ``root_ca`` and, with ``cert`` and ``key``
+    (PEM files), present that certificate on the links this session opens and accepts.
+
+    ``mtls`` (default: whether a certificate is given) asks zenoh for mutual authentication: a
+    connecting session shows its certificate, a listener refuses a peer without one that
+    ``root_ca`` signed. Server names are verified (a service's certificate must name the host
+    or IP address of the endpoint, e.g. ``IP:127.0.0.1``).
+
+    Raises:
+        InvalidInputError: a file that is missing or unreadable, a certificate without its key (or
+            the other way round), or ``mtls`` without a certificate.
+    """
+    section: dict[str, Any] = {"root_ca_certificate": _readable("tls_root_ca", root_ca)}
+    if (cert is None) != (key is None):
+        field = "tls_key" if key is None else "tls_cert"
+        raise InvalidInputError(field, "a certificate and its key together", None)
+    mutual = cert is not None if mtls is None else mtls
+    if cert is not None and key is not None:
+        cert_path, key_path = _readable("tls_cert", cert), _readable("tls_key", key)
+        section |= {
+            "connect_certificate": cert_path,
+            "connect_private_key": key_path,
+            "listen_certificate": cert_path,
+            "listen_private_key": key_path,
+        }
+    elif mutual:
+        raise InvalidInputError("tls_cert", "a certificate and key for mutual TLS", None)
+    section["enable_mtls"] = mutual
+    return section
+
 
 def session_config(
     connect: Sequence[str],
     mode: Literal["peer", "client"] = "peer",
     listen: Sequence[str] = (),
+    *,
+    tls_root_ca: PathLike | None = None,
+    tls_cert: PathLike | None = None,
+    tls_key: PathLike | None = None,
 ) -> Any:
     """A ``zenoh.Config`` for a client session: ``mode``, explicit endpoints, no scouting.
 
     ``peer`` (the default) opens even while the service is down and keeps trying to connect;
-    ``client`` (behind a router) needs the router up when it opens.
+    ``client`` (behind a router) needs the router up when it opens. With ``tls_root_ca`` (and
+    for mutual TLS ``tls_cert`` and ``tls_key``) the session can join ``tls/`` endpoints
+    (:func:`tls_config`); without, it is plain zenoh.
     """
+    tls = None
+    if tls_root_ca is not None:
+        tls = tls_config(tls_root_ca, tls_cert, tls_key)
+    elif tls_cert is not None or tls_key is not None:
+        raise InvalidInputError("tls_root_ca", "the CA that signed the service's certificate", None)
     zenoh = _zenoh()
     config = zenoh.Config()
+    if tls is not None:
+        config.insert_json5("transport/link/tls", json.dumps(tls))
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     config.insert_json5("listen/endpoints", json.dumps(list(listen)))
@@ -124,6 +197,10 @@ class ZenohTransport:
         spread: spread the queries over the ready replicas (False: every query on the plain key,
             to the replica the router picks).
         quarantine: seconds a replica that gave no reply is skipped (unless its token comes back).
+        tls_root_ca: for ``tls/`` endpoints: the CA that signed the service's certificate (PEM);
+            not with ``config`` or ``session`` (theirs holds the TLS section, if any).
+        tls_cert: this client's certificate (PEM), for a service that asks for mutual TLS.
+        tls_key: the certificate's private key (PEM).
     """
 
     def __init__(
@@ -136,6 +213,9 @@ class ZenohTransport:
         config: Any = None,
         spread: bool = True,
         quarantine: float = 2.0,
+        tls_root_ca: PathLike | None = None,
+        tls_cert: PathLike | None = None,
+        tls_key: PathLike | None = None,
     ) -> None:
         if isinstance(connect, str):
             raise InvalidInputError("connect", "a list of endpoints like ['tcp/127.0.0.1:7447']", connect)
@@ -147,6 +227,13 @@ class ZenohTransport:
         self.connect = list(connect)
         self.prefix = prefix
         self._mode = mode
+        tls_given = any(v is not None for v in (tls_root_ca, tls_cert, tls_key))
+        if tls_given and (config is not None or session is not None):
+            raise InvalidInputError("tls_root_ca", "TLS files or a config/session, not both", tls_root_ca)
+        if config is None and session is None:  # TLS material checked now, not at the first query
+            config = session_config(
+                self.connect, mode, tls_root_ca=tls_root_ca, tls_cert=tls_cert, tls_key=tls_key
+            )
         self._config = config
         self._owned = session is None
         self._session = session

@@ -82,6 +82,24 @@ class ServiceSettings(BaseSettings):
     """Key prefix of the queryables: ``<prefix>/<scenario>/<operation>``."""
     zenoh_drain_seconds: Annotated[float, Field(ge=0.0, le=60.0)] = 0.5
     """On shutdown, how long to keep answering in-flight queries after undeclaring."""
+    zenoh_tls_root_ca: Path | None = None
+    """The CA (PEM) that zenoh peers' certificates must chain to: needed for ``tls/`` endpoints
+    (docs: zenoh over TLS and access control)."""
+    zenoh_tls_cert: Path | None = None
+    """The service's certificate (PEM) on the TLS links it accepts and opens."""
+    zenoh_tls_key: Path | None = None
+    """The certificate's private key (PEM)."""
+    zenoh_tls_mtls: bool = True
+    """With a certificate: mutual TLS, every peer must show a certificate the CA signed (and the
+    service listens on ``tls/`` endpoints only)."""
+    zenoh_access_control: bool = False
+    """zenoh's access control, deny by default, subjects by certificate common name (needs mutual
+    TLS, peer mode): ``zenoh_acl_service_names`` serve under the prefix, ``zenoh_acl_client_names``
+    query it (:mod:`forethought.server.zenoh_security`)."""
+    zenoh_acl_service_names: list[str] = Field(default_factory=lambda: ["forethought-service"])
+    """Certificate common names that may serve under the prefix (other replicas)."""
+    zenoh_acl_client_names: list[str] = Field(default_factory=lambda: ["forethought-client"])
+    """Certificate common names that may query (and follow the replicas' liveliness tokens)."""
 
     # -- scenarios --
     default_scenarios: bool = True
@@ -251,13 +269,56 @@ class ServiceSettings(BaseSettings):
             raise ValueError(f"no such file: {value}")
         return value
 
+    @field_validator("zenoh_tls_root_ca", "zenoh_tls_cert", "zenoh_tls_key")
+    @classmethod
+    def _pem_file(cls, value: Path | None) -> Path | None:
+        if value is not None and not value.is_file():
+            raise ValueError(f"no such file: {value}")
+        if value is not None and not os.access(value, os.R_OK):
+            raise ValueError(f"cannot read {value}")
+        return value
+
+    @field_validator("zenoh_acl_service_names", "zenoh_acl_client_names")
+    @classmethod
+    def _common_names(cls, value: list[str]) -> list[str]:
+        if any(not name.strip() or not name.isprintable() for name in value):
+            raise ValueError(f"expected certificate common names (non-empty, printable), got {value!r}")
+        return value
+
     @model_validator(mode="after")
     def _something_to_serve(self) -> ServiceSettings:
         if self.zenoh and self.zenoh_mode == "client" and not self.zenoh_connect:
             raise ValueError("zenoh_mode 'client' needs at least one zenoh_connect endpoint (a router)")
         if self.zenoh and self.zenoh_mode == "peer" and not (self.zenoh_listen or self.zenoh_connect):
             raise ValueError("zenoh_mode 'peer' needs zenoh_listen or zenoh_connect endpoints")
+        self._check_zenoh_tls()
         return self
+
+    def _check_zenoh_tls(self) -> None:
+        if (self.zenoh_tls_cert is None) != (self.zenoh_tls_key is None):
+            raise ValueError("zenoh_tls_cert and zenoh_tls_key go together")
+        if self.zenoh_tls_cert is not None and self.zenoh_tls_root_ca is None:
+            raise ValueError("zenoh_tls_cert needs zenoh_tls_root_ca (the CA peers' certificates chain to)")
+        listen = self.zenoh_listen if self.zenoh and self.zenoh_mode == "peer" else []
+        plain = [e for e in listen if not e.startswith(("tls/", "quic/"))]
+        if self.zenoh_config_file is None and self.zenoh_tls_cert is None and len(plain) < len(listen):
+            raise ValueError("a tls/ zenoh_listen endpoint needs zenoh_tls_cert and zenoh_tls_key")
+        mutual = self.zenoh_tls_cert is not None and self.zenoh_tls_mtls
+        if mutual and plain:
+            raise ValueError(
+                f"with mutual TLS every zenoh_listen endpoint must be tls/ (a peer would join "
+                f"{plain[0]} without a certificate)"
+            )
+        if self.zenoh_access_control and not mutual:
+            raise ValueError(
+                "zenoh_access_control knows peers by certificate: it needs zenoh_tls_root_ca, "
+                "zenoh_tls_cert and zenoh_tls_key with zenoh_tls_mtls"
+            )
+        if self.zenoh_access_control and self.zenoh_mode != "peer":
+            raise ValueError(
+                "zenoh_access_control is for a peer that clients connect to; behind a router, "
+                "configure the router's access control (docs: zenoh over TLS and access control)"
+            )
 
     @property
     def graph_cache_path(self) -> Path:

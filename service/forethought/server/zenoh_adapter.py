@@ -40,6 +40,7 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -58,6 +59,7 @@ from forethought.server.registry import ScenarioRegistry
 from forethought.server.settings import ServiceSettings
 from forethought.server.signing import ReplySigner, load_signer
 from forethought.server.verdicts_digest import verdicts_digest
+from forethought.server.zenoh_security import access_control_section, tls_section
 from forethought_client.transports.zenoh import prefer_compact_runtime
 from forethought_client.wire import (
     JSON_MEDIA_TYPE,
@@ -88,9 +90,14 @@ def session_config(
     listen: list[str],
     connect: list[str],
     config_file: str | None = None,
+    *,
+    tls: Mapping[str, Any] | None = None,
+    access_control: Mapping[str, Any] | None = None,
 ) -> zenoh.Config:
     """A zenoh configuration with explicit endpoints and no scouting (no multicast, no gossip).
 
+    ``tls`` (zenoh's ``transport/link/tls`` section) and ``access_control`` (its ACL), when given,
+    replace those sections of ``config_file`` (:mod:`forethought.server.zenoh_security`).
     The process's zenoh runtime is the client's compact one unless ``ZENOH_RUNTIME`` says otherwise
     (:func:`~forethought_client.transports.zenoh.prefer_compact_runtime`)."""
     prefer_compact_runtime()
@@ -100,6 +107,10 @@ def session_config(
     config.insert_json5("connect/endpoints", json.dumps(connect))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
+    if tls is not None:
+        config.insert_json5("transport/link/tls", json.dumps(dict(tls)))
+    if access_control is not None:
+        config.insert_json5("access_control", json.dumps(dict(access_control)))
     return config
 
 
@@ -108,7 +119,12 @@ def open_session(settings: ServiceSettings) -> zenoh.Session:
     config_file = str(settings.zenoh_config_file) if settings.zenoh_config_file else None
     try:
         config = session_config(
-            settings.zenoh_mode, settings.zenoh_listen, settings.zenoh_connect, config_file
+            settings.zenoh_mode,
+            settings.zenoh_listen,
+            settings.zenoh_connect,
+            config_file,
+            tls=tls_section(settings),
+            access_control=access_control_section(settings),
         )
         return zenoh.open(config)
     except zenoh.ZError as exc:
