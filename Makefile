@@ -1,5 +1,5 @@
 # The two entry points of the README. Both create and reuse .venv (scripts/setup-venv.sh).
-.PHONY: demo test venv
+.PHONY: demo test venv image-check stack-check
 
 venv:
 	@./scripts/setup-venv.sh
@@ -12,3 +12,10 @@ test: venv
 	.venv/bin/mypy
 	.venv/bin/lint-imports
 	.venv/bin/pytest
+
+# The container image and the compose stack, built and run with podman (docs/deploy.md); root, apt.
+image-check: venv
+	nice -n 10 .venv/bin/python scripts/image_check.py
+
+stack-check: venv
+	nice -n 10 .venv/bin/python scripts/stack_check.py
