@@ -88,6 +88,7 @@ def test_every_operation_conforms(server: LiveService, tmp_path: Path) -> None:
     assert isinstance(operations, dict) and operations["tested"] == operations["total"] - 1 == 12
     cases = main["test_cases"]
     assert isinstance(cases, dict) and cases["generated"] > 300
+    print(f"schemathesis: {cases['generated']} cases over {operations['tested']} operations, 0 failures")
     rates = main["valid_rates"]
     assert isinstance(rates, dict)
     for operation in (

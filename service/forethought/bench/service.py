@@ -239,13 +239,14 @@ def process_cpu_seconds(pid: int) -> float:
     with open(f"/proc/{pid}/stat", "rb") as stat:
         fields = stat.read().rsplit(b")", 1)[1].split()  # after the command name, which may hold spaces
     seconds = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)
-    for child in _children(pid):
+    for child in child_pids(pid):
         with contextlib.suppress(OSError):  # it exited in between
             seconds += process_cpu_seconds(child)
     return seconds
 
 
-def _children(pid: int) -> list[int]:
+def child_pids(pid: int) -> list[int]:
+    """The live child processes of ``pid`` (every thread's, from ``/proc``)."""
     children: list[int] = []
     for task in Path(f"/proc/{pid}/task").glob("*"):
         with contextlib.suppress(OSError):

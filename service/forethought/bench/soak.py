@@ -5,15 +5,16 @@ sustained load, and does its memory level off? The soak starts ``forethought ser
 127.0.0.1, runs ``--http-clients`` keep-alive HTTP clients and ``--zenoh-clients`` zenoh
 sessions (each its own thread, spread over worker processes) for ``--seconds``, each cycling
 through a mix of queries (single safe-actions and is-safe, binary batches, masks-next, and
-boards outside the graph that are expanded on demand), and samples the service's resident
-memory every ``--sample-seconds``. An error is any answer that is not a success; growth is
-the last RSS sample against the one taken when ``--warmup-seconds`` have passed. The command
-exits 1 on any error or a growth above ``--max-growth``.
+boards outside the graph that are expanded on demand), and samples the resident memory of the
+service and its expansion worker every ``--sample-seconds``. An error is any answer that is not
+a success; growth is the last RSS sample against the one taken when ``--warmup-seconds`` have
+passed. The command exits 1 on any error or a growth above ``--max-growth``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import tempfile
@@ -24,6 +25,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from forethought.bench.service import child_pids
 from forethought.server.launch import Process, free_port, start, wait_http
 
 Query = tuple[str, str, bytes]
@@ -48,11 +50,18 @@ def add_soak_bench_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def rss_bytes(pid: int) -> int:
-    """The resident set size of ``pid`` (from ``/proc``)."""
+    """The resident set size of ``pid`` and of its live children and theirs (the service's
+    expansion worker), from ``/proc``."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
-            return int(line.split()[1]) * 1024
-    raise RuntimeError(f"no VmRSS for process {pid}")
+            own = int(line.split()[1]) * 1024
+            break
+    else:
+        raise RuntimeError(f"no VmRSS for process {pid}")
+    for child in child_pids(pid):
+        with contextlib.suppress(OSError):  # it exited in between
+            own += rss_bytes(child)
+    return own
 
 
 def query_mix(world: str, seed: int = 0) -> list[Query]:
