@@ -17,6 +17,8 @@ The digest is over the arrays with the boards unpacked, so it names the graph, n
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -243,11 +245,18 @@ class ImaginedGraph:
         }
         (tmp / "meta.json").write_text(json.dumps(meta))
         old = target.with_name(f".{target.name}.{_writer()}.old")
-        if target.exists():
+        # A folder cannot be renamed over a folder: the old one goes aside first. Another writer of
+        # the same path may move it, or put its own in place, between the two renames: then its
+        # whole folder stands (written the same way) and this one is dropped.
+        with contextlib.suppress(FileNotFoundError):
             os.replace(target, old)
-        os.replace(tmp, target)
-        if old.exists():
-            shutil.rmtree(old, ignore_errors=True)
+        try:
+            os.replace(tmp, target)
+        except OSError as exc:
+            if exc.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
         return target
 
     @classmethod
