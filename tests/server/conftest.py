@@ -69,7 +69,11 @@ def served_scenarios(exact_scenarios: Path) -> tuple[bool, Path | None]:
 
 @pytest.fixture
 def make_settings(tmp_path: Path, exact_scenarios: Path) -> Callable[..., ServiceSettings]:
-    """Settings for in-process apps: exact scenarios, no zenoh, a private home."""
+    """Settings for in-process apps: exact scenarios, no zenoh, a private home, and expansions in
+    the adapters' threads. An app per test would start an expansion worker per test (a second or
+    two of importing torch, which the test's first expansion then waits for: test_http_app took
+    38 s instead of 20); test_expansion_worker.py and test_bounded_work.py ask for the worker, and
+    the services the tests start as processes (start_service) run it, as by default."""
 
     def make(**overrides: Any) -> ServiceSettings:
         values: dict[str, Any] = {
@@ -79,6 +83,7 @@ def make_settings(tmp_path: Path, exact_scenarios: Path) -> Callable[..., Servic
             "zenoh": False,
             "admin_token": "s3cret",
             "replica_id": "test",
+            "expansion_process": False,
         }
         values.update(overrides)
         return load_settings(None, **values)

@@ -106,7 +106,9 @@ def post_batch(client: TestClient, boards: np.ndarray) -> tuple[np.ndarray, list
 # -- the budget ----------------------------------------------------------------------------------
 @pytest.fixture
 def tiny_budget(make_settings: Callable[..., ServiceSettings]) -> Iterator[TestClient]:
-    with TestClient(create_app(make_settings(expansion_budget_seconds=TINY))) as client:
+    with TestClient(
+        create_app(make_settings(expansion_budget_seconds=TINY, expansion_process=True))
+    ) as client:
         wait_ready(client.get)
         yield client
 
@@ -280,7 +282,9 @@ def check_too_many(problem: dict[str, Any]) -> None:
 @pytest.fixture
 def one_at_a_time(make_settings: Callable[..., ServiceSettings]) -> FastAPI:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    settings = make_settings(client_max_pending=1, zenoh=True, zenoh_listen=[endpoint])
+    settings = make_settings(
+        client_max_pending=1, zenoh=True, zenoh_listen=[endpoint], expansion_process=True
+    )
     app = create_app(settings)
     app.state.endpoint = endpoint
     return app

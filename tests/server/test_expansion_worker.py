@@ -33,7 +33,7 @@ from .test_bounded_work import TINY, own_verdict, sokoban_runtime, unreachable_b
 
 @pytest.fixture
 def client(make_settings: Callable[..., ServiceSettings]) -> Iterator[TestClient]:
-    with TestClient(create_app(make_settings())) as client:
+    with TestClient(create_app(make_settings(expansion_process=True))) as client:
         wait_ready(client.get)
         yield client
 
