@@ -16,10 +16,7 @@ not proven: zenoh issue #1053 describes runtimes hung on such blocking pushes.)
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -29,7 +26,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from forethought.bench.failover import ROUTER_SCRIPT
+from forethought.bench.failover import router_process
 from forethought.pipeline import exact_graph, open_world
 from forethought_client import wire
 
@@ -41,27 +38,8 @@ KEY = wire.key_expr("sokoban-0", "safe-actions")
 
 @pytest.fixture
 def router() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}  # zenoh's own layout
-    process = subprocess.Popen(
-        [sys.executable, "-c", ROUTER_SCRIPT, endpoint],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        env=env,
-    )
-    try:
-        assert process.stdout is not None and process.stdout.readline() == b"ready\n", (
-            "the router did not start"
-        )
+    with router_process(f"tcp/127.0.0.1:{free_port()}") as endpoint:
         yield endpoint
-    finally:
-        if process.stdin is not None:
-            process.stdin.close()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
 
 
 def replica_tokens(session: zenoh.Session) -> list[str]:

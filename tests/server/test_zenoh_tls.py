@@ -39,6 +39,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from forethought.bench.failover import router_process
 from forethought.errors import ConfigurationError
 from forethought.pipeline import open_world
 from forethought.server.settings import ServiceSettings
@@ -191,49 +192,15 @@ def _start_tls_service(
 
 # A zenoh router in a process of its own (zenoh's own runtime layout, as zenohd would be; see
 # test_replicas.py): its configuration sections as JSON in argv[1].
-ROUTER_SCRIPT = """
-import json, sys, zenoh
-config = zenoh.Config()
-for key, value in json.loads(sys.argv[1]).items():
-    config.insert_json5(key, json.dumps(value))
-session = zenoh.open(config)
-print("ready", flush=True)
-sys.stdin.read()  # until stdin closes
-session.close()
-"""
-
-
 @pytest.fixture(scope="module")
 def router(pki: Pki) -> Iterator[str]:
     """A TLS router on 127.0.0.1 with the generated policy as its access control."""
-    endpoint = f"tls/127.0.0.1:{free_port()}"
     sections = {
-        "mode": "router",
-        "listen/endpoints": [endpoint],
-        "connect/endpoints": [],
-        "scouting/multicast/enabled": False,
-        "scouting/gossip/enabled": False,
         "transport/link/tls": tls_config(pki.ca, pki.router.cert, pki.router.key),
         "access_control": access_control_policy(wire.KEY_PREFIX, [SERVICE_CN], [CLIENT_CN], ["genuine"]),
     }
-    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
-    process = subprocess.Popen(
-        [sys.executable, "-c", ROUTER_SCRIPT, json.dumps(sections)],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        env=env,
-    )
-    try:
-        assert process.stdout is not None and process.stdout.readline() == b"ready\n", "no router"
+    with router_process(f"tls/127.0.0.1:{free_port()}", sections) as endpoint:
         yield endpoint
-    finally:
-        if process.stdin is not None:
-            process.stdin.close()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
 
 
 @pytest.fixture(scope="module")

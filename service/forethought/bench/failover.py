@@ -30,7 +30,8 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -48,11 +49,36 @@ config.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
 config.insert_json5("connect/endpoints", "[]")
 config.insert_json5("scouting/multicast/enabled", "false")
 config.insert_json5("scouting/gossip/enabled", "false")
+for key, value in json.loads(sys.argv[2] if len(sys.argv) > 2 else "{}").items():  # e.g. TLS, ACL
+    config.insert_json5(key, json.dumps(value))
 session = zenoh.open(config)
 print("ready", flush=True)
 sys.stdin.read()  # until stdin closes (or the process is stopped)
 session.close()
 """
+
+
+@contextmanager
+def router_process(endpoint: str, sections: Mapping[str, Any] | None = None) -> Iterator[str]:
+    """A zenoh router (:data:`ROUTER_SCRIPT`) listening on ``endpoint`` while the block runs, with
+    ``sections`` (zenoh config keys to values, e.g. ``transport/link/tls``) on top."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}  # zenoh's own layout
+    process = subprocess.Popen(
+        [sys.executable, "-c", ROUTER_SCRIPT, endpoint, json.dumps(dict(sections or {}))],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+    )  # fmt: skip
+    try:
+        if process.stdout is None or process.stdout.readline() != b"ready\n":
+            raise RuntimeError(f"the router on {endpoint} did not start")
+        yield endpoint
+    finally:
+        if process.stdin is not None:
+            process.stdin.close()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
 
 
 def add_failover_bench_arguments(parser: argparse.ArgumentParser) -> None:
