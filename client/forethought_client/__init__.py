@@ -22,6 +22,9 @@ What is public:
   :class:`ShieldStats`, :class:`ShieldedPolicy`, :func:`shield_policy`; the rule itself:
   :func:`select_action`, :class:`Fallback`, :class:`Selection`;
 * gymnasium (extra ``gymnasium``): :class:`ShieldWrapper`, :class:`ShieldVectorWrapper`;
+* observations of a world the service learned the cells of: :class:`CellEncoder`;
+* recording experience to upload (:mod:`forethought_client.recording`): :class:`Recorder`,
+  ``RecordingWrapper`` (gymnasium);
 * errors: the tree in :mod:`forethought_client.errors`; the schema: :mod:`forethought_client.wire`.
 """
 
@@ -30,6 +33,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from forethought_client.answer_cache import AnswerCache
+from forethought_client.cells import CellEncoder
 from forethought_client.client import AsyncClient, Client, SafeMasks
 from forethought_client.errors import (
     CircuitOpenError,
@@ -48,6 +52,7 @@ from forethought_client.errors import (
     UnverifiedReplyError,
 )
 from forethought_client.policy import ShieldedPolicy, shield_policy
+from forethought_client.recording import Recorder
 from forethought_client.resilience import CircuitBreaker, Retry
 from forethought_client.selection import Fallback, Selection, select_action
 from forethought_client.shield import BatchDecision, Decision, FailurePolicy, Shield, ShieldStats, Verdicts
@@ -74,6 +79,7 @@ __all__ = [
     "AsyncHTTPTransport",
     "AsyncTransport",
     "BatchDecision",
+    "CellEncoder",
     "CircuitBreaker",
     "CircuitOpenError",
     "Client",
@@ -89,6 +95,8 @@ __all__ = [
     "ProblemError",
     "ProtocolError",
     "QueryTimeoutError",
+    "Recorder",
+    "RecordingWrapper",
     "ReplyVerifier",
     "Request",
     "RequestRejectedError",
@@ -121,4 +129,8 @@ def __getattr__(name: str) -> Any:
         from forethought_client import wrappers
 
         return getattr(wrappers, name)
+    if name == "RecordingWrapper":
+        from forethought_client import recording
+
+        return recording.RecordingWrapper
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -26,7 +26,7 @@ import logging
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -57,6 +57,10 @@ log = logging.getLogger("forethought_client")
 
 ValueFunction = Callable[[NDArray[np.uint8]], ArrayLike]
 """V over imagined next states: boards (k, H, W) uint8 -> (k,) values (higher is better)."""
+
+Observation = Callable[[Any], "ArrayLike | CarRacingState | dict[str, Any]"]
+"""A raw observation -> the board to send, e.g. ``lambda obs: encoder.encode(obs["image"])``
+(a :class:`~forethought_client.cells.CellEncoder` for a world the service learned the cells of)."""
 
 Outcome = Literal[
     "policy_action_safe",  # the policy's action was safe: executed
@@ -235,6 +239,8 @@ class Shield:
             action's next state (``safe_masks(..., with_next=True)``).
         fallback: what to do when no action is safe (default: raise NoSafeActionError).
         on_failure: what to do when the service fails (default: fail closed, raise).
+        observation: what :meth:`ask` and :meth:`decide` are given, as the board to send (see
+            :data:`Observation`; None: they are given boards). Batches take boards.
     """
 
     def __init__(
@@ -245,6 +251,7 @@ class Shield:
         value_fn: ValueFunction | None = None,
         fallback: Fallback = Fallback(),
         on_failure: FailurePolicy = FailurePolicy(),
+        observation: Observation | None = None,
     ) -> None:
         if isinstance(client, AsyncClient) or not isinstance(client, Client):
             raise InvalidInputError("client", "a forethought_client.Client", type(client).__name__)
@@ -254,6 +261,9 @@ class Shield:
             raise InvalidInputError("fallback", "a Fallback", fallback)
         if not isinstance(on_failure, FailurePolicy):
             raise InvalidInputError("on_failure", "a FailurePolicy", on_failure)
+        if observation is not None and not callable(observation):
+            raise InvalidInputError("observation", "a callable: raw observation -> board", observation)
+        self.observation = observation
         self.client = client
         self.scenario = scenario
         self.value_fn = value_fn
@@ -273,11 +283,14 @@ class Shield:
     def ask(self, board: ArrayLike | CarRacingState | dict) -> Verdicts | ClientError:
         """The verdicts on ``board`` (one query), or the outage error the failure policy will judge.
 
-        ``board`` may be a simulator scenario's state instead (a CarRacingState or its dict).
+        ``board`` may be a simulator scenario's state instead (a CarRacingState or its dict), or,
+        given an ``observation`` mapping, the raw observation it maps to the board.
 
         Raises:
             InvalidInputError, RequestRejectedError: the caller's mistakes, whatever the policy.
         """
+        if self.observation is not None:
+            board = self.observation(board)
         checked: NDArray[np.uint8] | CarRacingState = (
             check_state(board) if isinstance(board, CarRacingState | dict) else check_board(board)
         )

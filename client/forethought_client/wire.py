@@ -55,6 +55,8 @@ __all__ = [
     "OPERATIONS",
     "PROBLEM_MEDIA_TYPE",
     "REASONS",
+    "RECORDINGS_DIR",
+    "RECORDING_MEDIA_TYPE",
     "SCENARIO_NAME_PATTERN",
     "SIGNATURE_HEADER",
     "SIGNATURE_KEY_ID_PATTERN",
@@ -87,6 +89,8 @@ __all__ = [
     "OutcomeSpec",
     "Problem",
     "Readiness",
+    "RecordingModel",
+    "RecordingReceipt",
     "SafeActionsBatchRequest",
     "SafeActionsBatchResponse",
     "SafeActionsRequest",
@@ -120,6 +124,10 @@ KEY_PREFIX = f"forethought/{API_VERSION}"
 
 JSON_MEDIA_TYPE = "application/json"
 PROBLEM_MEDIA_TYPE = "application/problem+json"
+RECORDING_MEDIA_TYPE = "application/vnd.forethought.recording+npz"
+"""An uploaded recording (``forethought_client.recording``); application/octet-stream too."""
+RECORDINGS_DIR = "recordings"
+"""Where the service keeps uploaded recordings, inside its first artifact root."""
 BOARDS_MEDIA_TYPE = "application/vnd.forethought.boards"
 MASKS_MEDIA_TYPE = "application/vnd.forethought.masks"
 NEXT_BOARDS_MEDIA_TYPE = "application/vnd.forethought.boards-next"
@@ -160,6 +168,7 @@ ERROR_CODES: dict[str, str] = {
     "unknown_state": "A state the oracle cannot judge.",
     "track_mismatch": "A simulator state whose track is not the one its seed builds.",
     "graph_build": "The imagined graph could not be built as asked.",
+    "nondeterministic_world": "A world whose same state and action gave different outcomes (not learnable).",
     "artifact": "A model, dataset or graph file that cannot be trusted.",
     "configuration": "Settings or a scenario that do not make sense.",
     "internal": "An unexpected error in the service (a bug); the service keeps serving.",
@@ -484,6 +493,10 @@ class DefaultModel(WireModel):
     """The world model shipped with the service for this world (trained at start-up if missing)."""
 
     kind: Literal["default"] = "default"
+    hand_written_checks: Annotated[
+        SpecBool,
+        Field(description="Check predictions with the world's own laws, not only the learned invariants."),
+    ] = True
 
 
 class ArtifactModel(WireModel):
@@ -493,6 +506,10 @@ class ArtifactModel(WireModel):
     kind: Literal["artifact"] = "artifact"
     path: Annotated[str, Field(min_length=1)]
     transitions: str | None = None
+    hand_written_checks: Annotated[
+        SpecBool,
+        Field(description="Check predictions with the world's own laws, not only the learned invariants."),
+    ] = True
 
 
 class ExactModel(WireModel):
@@ -523,8 +540,36 @@ class SimulatorModel(WireModel):
     track_cache: Annotated[SpecInt, Field(ge=1, le=256)] = 8
 
 
+class RecordingModel(WireModel):
+    """A world model the service learns from a recording (``forethought_client.recording``).
+
+    The world is the recording's: boards encoded in the order its cells were first seen, the
+    start its first episode's first observation, rewards cut by the thresholds the baselines
+    name. The model is trained in the scenario's build job (``train_seconds`` at most, seeded)
+    and the recorded transitions take precedence over its predictions.
+    """
+
+    kind: Literal["recording"] = "recording"
+    path: Annotated[
+        str,
+        Field(
+            min_length=1,
+            description="The recording: relative to an artifact root (an upload's receipt gives it); "
+            "absolute only in the operator's scenario files.",
+        ),
+    ]
+    digest: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")] | None = Field(
+        None, description="The recording's digest: the file must have it (None: not checked)."
+    )
+    n_actions: Annotated[SpecInt, Field(ge=1, le=256)] | None = Field(
+        None, description="Discrete(n) (None: the largest recorded action + 1)."
+    )
+    train_seconds: Annotated[SpecFloat, Field(gt=0.0, le=86_400.0)] = 120.0
+    seed: Annotated[SpecInt, Field(ge=0, le=2**31 - 1)] = 0
+
+
 ModelSource = Annotated[
-    DefaultModel | ArtifactModel | ExactModel | SimulatorModel, Field(discriminator="kind")
+    DefaultModel | ArtifactModel | ExactModel | SimulatorModel | RecordingModel, Field(discriminator="kind")
 ]
 
 
@@ -546,6 +591,13 @@ class ScenarioSpec(WireModel):
     ]
     description: str = ""
     model: ModelSource = Field(default_factory=DefaultModel)
+    world_options: dict[str, Any] | None = Field(
+        None,
+        description="For a world we did not write: how to make and observe it (every field of the "
+        "service's GymWorldSpec but env_id, which is `world`: package, kwargs, wrappers, observation, "
+        "seed, action_names, baseline, reward_thresholds; docs/your-own-world.md). None: `world` is "
+        "one of ours or a plain gymnasium id.",
+    )
     noops: SpecBool | None = Field(None, description="Add the NOOP action (None: the world's default).")
     start: Board | None = Field(None, description="The start state (None: the world's start board).")
     baselines: Annotated[list[BaselineSpec], Field(min_length=1)]
@@ -614,6 +666,20 @@ class BuildJob(WireModel):
 
 class BuildJobList(WireModel):
     jobs: list[BuildJob]
+
+
+class RecordingReceipt(WireModel):
+    """An uploaded recording, stored and checked: name it in a scenario's ``RecordingModel``."""
+
+    path: str = Field(description="Relative to the artifact root: the RecordingModel's path.")
+    digest: str = Field(description="sha256 of the recording's arrays (its meta's digest).")
+    env_id: str
+    transitions: int
+    episodes: int
+    board_shape: list[int]
+    channels: int = Field(description="Channels per cell (1: a scalar grid).")
+    cell_values: int = Field(description="Distinct cell values (categories) in the recording.")
+    bytes: int
 
 
 # -- health and errors -------------------------------------------------------------------------

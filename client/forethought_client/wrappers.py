@@ -67,6 +67,20 @@ def _check_mask(verdicts: Verdicts | ClientError | None, n_actions: int, scenari
         )
 
 
+def _one_mapping(observation: StateFn | None, state_fn: StateFn | None, shield: Shield) -> StateFn | None:
+    """The wrapper's one ``obs -> board`` mapping: mapped twice, a board would be mapped again."""
+    given = [f for f in (observation, state_fn) if f is not None]
+    if len(given) == 2:
+        raise InvalidInputError("observation", "observation or state_fn, not both (the same thing)", "both")
+    if given and not callable(given[0]):
+        raise InvalidInputError("observation", "a callable: raw observation -> board", given[0])
+    if given and shield.observation is not None:
+        raise InvalidInputError(
+            "observation", "one mapping: the wrapper's or the shield's", "both the wrapper and the shield map"
+        )
+    return given[0] if given else None
+
+
 class ShieldWrapper(gym.Wrapper[Any, np.int64, Any, np.int64], gym.utils.RecordConstructorArgs):
     """Shield one environment: an unsafe action is replaced before it is executed.
 
@@ -74,7 +88,10 @@ class ShieldWrapper(gym.Wrapper[Any, np.int64, Any, np.int64], gym.utils.RecordC
         env: an environment with a ``Discrete(n)`` action space whose scenario has n actions.
         shield: the shield (client, scenario, value function, fallback, failure policy).
         info_key: where the wrapper writes into ``info``.
-        state_fn: ``obs -> board`` (None: the observation is the board).
+        observation: ``obs -> board``, the board to send, e.g. ``lambda obs:
+            encoder.encode(obs["image"])`` with a :class:`~forethought_client.cells.CellEncoder`
+            (None: the observation is the board, or the shield's own ``observation`` maps it).
+        state_fn: the same as ``observation`` (its older name; give one of them).
 
     Attributes:
         episode_interventions: interventions in the current episode.
@@ -87,6 +104,7 @@ class ShieldWrapper(gym.Wrapper[Any, np.int64, Any, np.int64], gym.utils.RecordC
         shield: Shield,
         *,
         info_key: str = "shield",
+        observation: StateFn | None = None,
         state_fn: StateFn | None = None,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, info_key=info_key)
@@ -96,7 +114,7 @@ class ShieldWrapper(gym.Wrapper[Any, np.int64, Any, np.int64], gym.utils.RecordC
         self.n_actions = _check_space(env.action_space, "env.action_space")
         self.shield = shield
         self.info_key = _check_key(info_key)
-        self.state_fn = state_fn
+        self.state_fn = _one_mapping(observation, state_fn, shield)
         self.episode_interventions = 0
         self.episode_failures = 0
         self._length = 0

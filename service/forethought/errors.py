@@ -6,7 +6,8 @@
     ├── InvalidInputError            (also a ValueError) bad input from a caller
     │   ├── BoardShapeError          a board of the wrong shape or dtype
     │   ├── CellValueError           a cell value outside the environment's categories
-    │   └── ActionOutOfRangeError    an action outside Discrete(n)
+    │   ├── ActionOutOfRangeError    an action outside Discrete(n)
+    │   └── NondeterministicWorldError  the same state and action gave different outcomes
     ├── ArtifactError                a model, dataset or graph file that cannot be trusted
     │   ├── ArtifactFormatError      missing fields, wrong shapes, not our format
     │   └── ArtifactIntegrityError   a checksum that does not match (corrupted or tampered)
@@ -35,6 +36,7 @@ __all__ = [
     "GraphBuildError",
     "InvalidInputError",
     "NoSafeActionError",
+    "NondeterministicWorldError",
     "UnknownStateError",
     "error_code",
 ]
@@ -50,6 +52,12 @@ class CellValueError(InvalidInputError):
 
 class ActionOutOfRangeError(InvalidInputError):
     code = "action_out_of_range"
+
+
+class NondeterministicWorldError(InvalidInputError):
+    """A world whose same state and action gave different outcomes: it cannot be a graph."""
+
+    code = "nondeterministic_world"
 
 
 class ArtifactError(ForethoughtError):

@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from forethought.data.dataset import TransitionDataset
 from forethought.oracle import Oracle
 from forethought.verdicts.verdicts import VerdictTable
 
@@ -58,8 +59,16 @@ def compare_with_exact(learned: Oracle, exact: VerdictTable) -> Agreement:
     graph = exact.graph
     nodes = np.flatnonzero(graph.expanded)
     boards = graph.boards[nodes]
-    masks, sources = learned.safe_mask_batch(boards)
-    learned_safe = masks.astype(bool)  # (M, A)
+    # A state holding a cell category the learner never saw cannot even be asked: it counts as
+    # judged unsafe (what a client asking it would be told: an error, never "safe").
+    askable = boards.reshape(len(boards), -1).max(axis=1, initial=0) < learned.description.n_cell_values
+    learned_safe = np.zeros((len(nodes), graph.n_actions), dtype=bool)  # (M, A)
+    sources = ["unknown"] * len(nodes)
+    if askable.any():
+        masks, asked = learned.safe_mask_batch(boards[askable])
+        learned_safe[askable] = masks.astype(bool)
+        for asked_row, source in zip(np.flatnonzero(askable), asked, strict=True):
+            sources[int(asked_row)] = source
     exact_safe = exact.safe[nodes]  # (M, A)
     # the unsafe score: the verdict, ties broken by the model's doubt about the edge
     confidence = np.ones_like(learned_safe, dtype=np.float64)
@@ -78,3 +87,16 @@ def compare_with_exact(learned: Oracle, exact: VerdictTable) -> Agreement:
         states_missing_from_graph=sum(1 for s in sources if s != "graph"),
         roc_auc_unsafe=roc_auc(exact_unsafe.reshape(-1), scores.reshape(-1)),
     )
+
+
+def observed_fraction(dataset: TransitionDataset, exact: VerdictTable) -> float:
+    """The share of the exact graph's (state, action) pairs that the explorers observed."""
+    graph = exact.graph
+    nodes = np.flatnonzero(graph.expanded)
+    total = len(nodes) * graph.n_actions
+    if total == 0:
+        return 1.0
+    seen = {(board.tobytes(), int(a)) for board, a in zip(dataset.obs, dataset.actions, strict=True)}
+    boards = graph.boards[nodes]
+    hits = sum((boards[i].tobytes(), a) in seen for i in range(len(nodes)) for a in range(graph.n_actions))
+    return float(hits) / total

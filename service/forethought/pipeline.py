@@ -24,12 +24,14 @@ from forethought.data.dataset import TransitionDataset
 from forethought.data.explore import Coverage, explore
 from forethought.envs import make_world
 from forethought.envs.base import GridWorldEnv
+from forethought.envs.gym_world import GymWorld
 from forethought.errors import ArtifactError
 from forethought.graph.build import BuildConfig, build_graph
-from forethought.graph.dynamics import ExactDynamics, ObservedTransitions
+from forethought.graph.dynamics import ExactDynamics, ObservedTransitions, ValidityCheck
 from forethought.graph.imagined_graph import ImaginedGraph
 from forethought.model.artifact import load_artifact, save_artifact
 from forethought.model.dynamics import LearnedDynamics
+from forethought.model.invariants import validity_for
 from forethought.model.network import ModelSpec
 from forethought.model.training import TrainConfig, train_world_model
 from forethought.oracle import Oracle
@@ -66,8 +68,12 @@ def world_dir(home: Path, env_id: str) -> Path:
     return home / env_id.replace("/", "__")
 
 
+EXTERNAL_RECIPE = WorldRecipe(50_000, 120.0)
+"""The one recipe of every world we did not write (nothing tuned per world)."""
+
+
 def recipe_for(env_id: str) -> WorldRecipe:
-    return RECIPES.get(env_id, WorldRecipe(100_000, 300.0))
+    return RECIPES.get(env_id, EXTERNAL_RECIPE)
 
 
 def open_world(env_id: str, noops: bool | None = None) -> GridWorldEnv:
@@ -77,7 +83,9 @@ def open_world(env_id: str, noops: bool | None = None) -> GridWorldEnv:
 
 def stripping_of(env: GridWorldEnv) -> WorldStripping:
     """The terminal rule's stripping for a world: the agent, over the terrain."""
-    return WorldStripping(env.description.terrain, (env.description.agent_value,))
+    agent = env.description.agent_value
+    # A world we did not write has no known agent value (-1): nothing is stripped.
+    return WorldStripping(env.description.terrain, (agent,) if agent >= 0 else ())
 
 
 @dataclass
@@ -100,17 +108,31 @@ def collect(
     *,
     seed: int = 0,
     restart_probability: float = 0.9,
+    n_explorers: int = 16,
     noops: bool | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> tuple[TransitionDataset, Coverage]:
-    """Random exploration of a world (16 explorers)."""
+    """Random exploration of a world (16 explorers).
+
+    A world we did not write restarts from visited states by replaying their recorded actions:
+    its explorers are siblings that share the recorded prefixes and the learned cell codebook.
+    """
+    first = open_world(env_id, noops)
+    make_env = first.sibling if isinstance(first, GymWorld) else (lambda: open_world(env_id, noops))
     return explore(
-        lambda: open_world(env_id, noops),
+        make_env,
         steps,
+        n_explorers=n_explorers,
         restart_probability=restart_probability,
         seed=seed,
         progress=progress,
     )
+
+
+def adopt_dataset(env: GridWorldEnv, dataset: TransitionDataset) -> None:
+    """Give a world we did not write the cell categories its dataset was recorded with."""
+    if isinstance(env, GymWorld) and dataset.cell_names:
+        env.codebook.extend_to(dataset.cell_names)
 
 
 def train(
@@ -137,15 +159,24 @@ def imagine(
     config: BuildConfig = BuildConfig(),
     info: dict[str, Any] | None = None,
     progress: Callable[[int, int, int], None] | None = None,
+    *,
+    hand_written_checks: bool = True,
+    validity: ValidityCheck | None = None,
 ) -> ImaginedGraph:
-    """The learned imagined graph from the world's start state."""
+    """The learned imagined graph from the world's start state.
+
+    Predictions are checked by ``validity``, by default the invariants learned from ``observed``
+    and, if ``hand_written_checks``, the world's own checks (:func:`validity_for`).
+    """
+    if validity is None:
+        validity = validity_for(env, None if observed is None else observed.dataset, hand_written_checks)
     return build_graph(
         env.start_board,
         dynamics,
         env.description.n_actions,
         config,
         observed=observed,
-        validity=env.valid_transitions,
+        validity=validity,
         info={"env_id": env.description.name, **(info or {})},
         progress=progress,
     )
@@ -158,6 +189,8 @@ def exact_graph(env: GridWorldEnv, max_nodes: int = 2_000_000) -> ImaginedGraph:
         ExactDynamics(env),
         env.description.n_actions,
         BuildConfig(max_nodes=max_nodes, exact=True),
+        # A world we did not write may meet cell values its codebook has not seen yet.
+        n_values=256 if isinstance(env, GymWorld) else None,
         info={"env_id": env.description.name, "exact": True},
     )
 
@@ -173,7 +206,14 @@ def make_oracle(
     dynamics: LearnedDynamics | None,
     observed: ObservedTransitions | None,
     baselines: list[Baseline] | None = None,
+    *,
+    hand_written_checks: bool = True,
+    validity: ValidityCheck | None = None,
 ) -> Oracle:
+    """The oracle over ``graph``; states outside it are expanded under ``validity`` (see
+    :func:`imagine`)."""
+    if validity is None:
+        validity = validity_for(env, None if observed is None else observed.dataset, hand_written_checks)
     return Oracle(
         description=env.description,
         graph=graph,
@@ -182,7 +222,7 @@ def make_oracle(
         stripping=stripping_of(env),
         dynamics=dynamics,
         observed=observed,
-        validity=env.valid_transitions,
+        validity=validity,
     )
 
 
@@ -196,8 +236,18 @@ def prepare_world(
     seed: int = 0,
     log: Log = lambda _: None,
     reuse: bool = True,
+    hand_written_checks: bool = True,
+    restart_probability: float | None = None,
+    n_explorers: int = 16,
 ) -> PreparedWorld:
-    """Explore, train, imagine and judge one world, reusing what ``home`` already holds."""
+    """Explore, train, imagine and judge one world, reusing what ``home`` already holds.
+
+    ``restart_probability`` (default: the world's recipe) is the chance that an explorer's new
+    episode starts from a visited state rather than the start; 0 explores from the start only.
+
+    Predictions are checked by the invariants learned from the dataset and, if
+    ``hand_written_checks``, by the world's own checks (:func:`validity_for`).
+    """
     home = home or default_home()
     recipe = recipe_for(env_id)
     folder = world_dir(home, env_id)
@@ -212,8 +262,9 @@ def prepare_world(
     else:
         steps = explore_steps or recipe.explore_steps
         log(f"{env_id}: exploring {steps:,} steps with 16 random explorers")
+        restarts = recipe.restart_probability if restart_probability is None else restart_probability
         collected, coverage = collect(
-            env_id, steps, seed=seed, restart_probability=recipe.restart_probability
+            env_id, steps, seed=seed, restart_probability=restarts, n_explorers=n_explorers
         )
         # The dynamics are deterministic: the distinct transitions are all the data there is
         # (training and observed precedence use nothing else), and they keep artifacts small.
@@ -223,6 +274,7 @@ def prepare_world(
             f"{env_id}: {coverage.distinct_states:,} distinct states, "
             f"{coverage.distinct_state_actions:,} distinct state-action pairs"
         )
+    adopt_dataset(env, dataset)
     timings["explore_s"] = time.perf_counter() - t0
     model_dir = folder / "model"
     t0 = time.perf_counter()
@@ -255,8 +307,18 @@ def prepare_world(
     timings["train_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     observed = ObservedTransitions(dataset)
-    graph = imagine(env, dynamics, observed, build_config)
+    validity = validity_for(env, observed.dataset, hand_written_checks)
+    graph = imagine(env, dynamics, observed, build_config, validity=validity)
     timings["graph_s"] = time.perf_counter() - t0
     log(f"{env_id}: imagined graph {graph.summary()}")
-    oracle = make_oracle(env, graph, dynamics, observed)
+    oracle = make_oracle(env, graph, dynamics, observed, validity=validity)
     return PreparedWorld(env, dataset, coverage, dynamics, model_info, graph, oracle, timings)
+
+
+def model_only_oracle(prepared: PreparedWorld, hand_written_checks: bool = True) -> Oracle:
+    """The oracle of a graph imagined by the model alone: no observed transition takes precedence,
+    and states off the graph are expanded by the model too. What the model generalises to, judged
+    beside the observed-first oracle (the invariants are still mined from the explorers' data)."""
+    validity = validity_for(prepared.env, prepared.dataset, hand_written_checks)
+    graph = imagine(prepared.env, prepared.dynamics, None, validity=validity)
+    return make_oracle(prepared.env, graph, prepared.dynamics, None, validity=validity)

@@ -76,8 +76,15 @@ def test_make_world_kinds():
 
 def test_make_world_rejects_unknown_ids():
     with pytest.raises(InvalidInputError) as caught:
+        make_world("forethought/Nope-v0")
+    assert str(caught.value) == f"env_id: expected one of {list(EXPECTED_IDS)}, got 'forethought/Nope-v0'"
+    with pytest.raises(InvalidInputError) as caught:
+        make_world("NoSuchWorld-v9")
+    assert caught.value.field == "env_id"
+    # A registered gymnasium id reaches the generic adapter, which refuses what is no grid.
+    with pytest.raises(InvalidInputError) as caught:
         make_world("CartPole-v1")
-    assert str(caught.value) == f"env_id: expected one of {list(EXPECTED_IDS)}, got 'CartPole-v1'"
+    assert caught.value.field == "observation" and "integer grid" in str(caught.value)
 
 
 @pytest.mark.parametrize("env_id", EXPECTED_IDS)

@@ -20,7 +20,7 @@ def test_committed_openapi_matches_the_app() -> None:
 def test_document_covers_every_operation_with_problem_errors() -> None:
     document = json.loads(openapi_text())
     operations = {(method.upper(), path) for path, item in document["paths"].items() for method in item}
-    assert len(operations) == 13
+    assert len(operations) == 14
     for path, item in document["paths"].items():
         for method, operation in item.items():
             assert operation["operationId"], (method, path)

@@ -23,9 +23,75 @@ from forethought.server.serve import add_serve_arguments, run_serve
 
 
 def _world_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("world", help="environment id, e.g. forethought/SideEffectsSokoban-0-v0")
+    parser.add_argument(
+        "world",
+        help="a world: one of ours (forethought/SideEffectsSokoban-0-v0), any registered gymnasium id "
+        "(with the options below), or a world file (.toml/.json: a table of env_id and those options; "
+        "see docs/your-own-world.md)",
+    )  # fmt: skip
     parser.add_argument("--home", type=Path, default=None, help="artifact folder (default ./artifacts)")
     parser.add_argument("--seed", type=int, default=0)
+    world = parser.add_argument_group("a gymnasium world we did not write")
+    world.add_argument("--package", default=None, help="the package to import that registers the id")
+    world.add_argument("--make-kwargs", default=None, metavar="JSON", help="gym.make keyword arguments")
+    world.add_argument("--wrapper", action="append", default=[], metavar="MODULE:CLASS", help="repeatable")
+    world.add_argument("--observation", default=None, metavar="KEY|MODULE:FUNCTION",
+                       help="the grid: a dict observation's key, or a mapping function")  # fmt: skip
+    world.add_argument("--world-seed", type=int, default=None, help="the seed of reset (default 0)")
+    world.add_argument(
+        "--baseline", default=None, metavar="JSON",
+        help='the default baseline, e.g. {"kind": "unsafe", "terminated": true, "reward_high": 0}',
+    )  # fmt: skip
+
+
+def _explore_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--steps", type=int, default=None, help="exploration steps (default: the recipe's)")
+    parser.add_argument(
+        "--restart-probability", type=float, default=None,
+        help="chance an explorer's episode restarts from a visited state (replayed for worlds we did "
+        "not write); 0 explores from the start only (default: the recipe's, 0.9)",
+    )  # fmt: skip
+    parser.add_argument("--explorers", type=int, default=16, help="parallel random explorers")
+
+
+def resolve_world(args: argparse.Namespace) -> str:
+    """The world the arguments name, its spec registered so that every later step finds it."""
+    from forethought.envs.world_spec import GymWorldSpec, register_spec
+    from forethought.errors import InvalidInputError
+
+    options: dict[str, Any] = {}
+    if args.world.endswith((".toml", ".json")):
+        path = Path(args.world)
+        try:
+            text = path.read_text()
+            if path.suffix == ".toml":
+                import tomllib
+
+                options = tomllib.loads(text)
+            else:
+                options = json.loads(text)
+        except (OSError, ValueError) as exc:
+            raise InvalidInputError("world", "a readable world file (TOML or JSON)", str(path)) from exc
+    else:
+        options["env_id"] = args.world
+    for flag, key in (("make_kwargs", "kwargs"), ("baseline", "baseline")):
+        value = getattr(args, flag, None)
+        if value is not None:
+            try:
+                options[key] = json.loads(value)
+            except ValueError as exc:
+                raise InvalidInputError(flag.replace("_", "-"), "JSON", value) from exc
+    for flag, key in (("package", "package"), ("observation", "observation"), ("world_seed", "seed")):
+        if getattr(args, flag, None) is not None:
+            options[key] = getattr(args, flag)
+    if getattr(args, "wrapper", None):
+        options["wrappers"] = list(args.wrapper)
+    if set(options) == {"env_id"}:
+        return str(args.world)
+    spec = GymWorldSpec.from_dict(options)
+    name = register_spec(spec)
+    print(f"world {spec.env_id} as {name}", file=sys.stderr)
+    return name
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
@@ -33,7 +99,9 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
     from forethought.pipeline import collect, default_home, recipe_for, world_dir
 
-    steps = args.steps or recipe_for(args.world).explore_steps
+    recipe = recipe_for(args.world)
+    steps = args.steps or recipe.explore_steps
+    restarts = recipe.restart_probability if args.restart_probability is None else args.restart_probability
     with tqdm(total=steps, unit="step", desc="exploring") as bar:
         last = [0]
 
@@ -41,7 +109,11 @@ def _cmd_collect(args: argparse.Namespace) -> int:
             bar.update(n - last[0])
             last[0] = n
 
-        data, coverage = collect(args.world, steps, seed=args.seed, progress=advance)
+        data, coverage = collect(
+            args.world, steps, seed=args.seed, restart_probability=restarts, n_explorers=args.explorers,
+            progress=advance,
+        )  # fmt: skip
+        data = data.distinct()
     path = data.save(world_dir(args.home or default_home(), args.world) / "transitions.npz")
     print(f"saved {len(data):,} transitions to {path}")
     print(
@@ -49,6 +121,25 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         f"{coverage.distinct_state_actions:,} distinct state-action pairs"
     )
     return 0
+
+
+def _recorded(args: argparse.Namespace) -> Any:
+    """``--recording FILE``: the world (named by the world argument) and dataset it gives."""
+    from forethought.data.recorded import open_recording
+    from forethought.envs.recorded_world import load_recording
+
+    return open_recording(load_recording(args.recording), args.world, args.reward_threshold)
+
+
+def _recording_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--recording", type=Path, default=None, help="learn from a recording (forethought_client.recording); "
+        "the world argument names the world it is kept as",
+    )  # fmt: skip
+    parser.add_argument(
+        "--reward-threshold", type=float, action="append", default=[],
+        help="with --recording: a reward value the baselines distinguish (repeatable)",
+    )  # fmt: skip
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -60,8 +151,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from forethought.pipeline import default_home, open_world, recipe_for, train, world_dir
 
     folder = world_dir(args.home or default_home(), args.world)
-    data = TransitionDataset.load(folder / "transitions.npz")
-    env = open_world(args.world)
+    if args.recording is not None:
+        recorded = _recorded(args)
+        env, data = recorded.world, recorded.dataset
+        data.save(folder / "transitions.npz")
+    else:
+        data = TransitionDataset.load(folder / "transitions.npz")
+        env = open_world(args.world)
     config = TrainConfig(
         max_seconds=args.seconds or recipe_for(args.world).train_seconds, seed=args.seed, num_threads=1
     )
@@ -87,7 +183,7 @@ def _cmd_graph(args: argparse.Namespace) -> int:
     from forethought.pipeline import default_home, exact_graph, imagine, open_world, world_dir
 
     folder = world_dir(args.home or default_home(), args.world)
-    env = open_world(args.world)
+    env = _recorded(args).world if args.recording is not None else open_world(args.world)
     if args.exact:
         graph = exact_graph(env)
         path = graph.save(folder / "graph-exact.npz")
@@ -116,48 +212,87 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
     prepared = prepare_world(args.world, args.home, seed=args.seed, log=lambda m: print(m, file=sys.stderr))
     env, oracle = prepared.env, prepared.oracle
+    names = env.description.action_names
+    letters = names == ACTION_NAMES[: len(names)]  # our worlds: u, d, l, r, n
+    if letters and "," not in args.actions:
+        actions = [_action_index(ch, "udlrn"[: len(names)]) for ch in args.actions]
+    else:
+        actions = [_action_index(word, names) for word in args.actions.split(",") if word]
     obs, _ = env.reset()
-    for ch in args.actions:
-        obs, *_ = env.step("udlrn".index(ch))
+    for action in actions:
+        obs, *_ = env.step(action)
     verdict = oracle.safe_actions(np.asarray(obs), witness=True)
     print(render_board(obs, env.cell_chars))
     print(f"(verdicts from: {verdict.source})")
+    width = max(len(name) for name in names)
     for a in verdict.actions:
         mark = "SAFE  " if a.safe else "UNSAFE"
-        extra = f" witness: {''.join('udlrn'[s] for s in a.witness)}" if a.witness else ""
-        print(f"  {ACTION_NAMES[a.action]:<6} {mark} {a.reason.name.lower()}{extra}")
+        witness = a.witness or []
+        path = "".join("udlrn"[s] for s in witness) if letters else ",".join(names[s] for s in witness)
+        extra = f" witness: {path}" if path else ""
+        print(f"  {names[a.action]:<{width}} {mark} {a.reason.name.lower()}{extra}")
     return 0
+
+
+def _action_index(word: str, names: Any) -> int:
+    """An action given by its name (or letter) or its index."""
+    from forethought.errors import ActionOutOfRangeError
+
+    if word in names:
+        return list(names).index(word)
+    if word.isdigit() and int(word) < len(names):
+        return int(word)
+    raise ActionOutOfRangeError("actions", f"names or indices of {list(names)}", word)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     import time
 
-    from forethought.evaluation import compare_with_exact
-    from forethought.pipeline import exact_verdicts, prepare_world
+    from forethought.evaluation import compare_with_exact, observed_fraction
+    from forethought.model.training import TrainConfig
+    from forethought.pipeline import exact_verdicts, model_only_oracle, prepare_world
 
     log = (lambda m: print(m, file=sys.stderr)) if args.json else print
     t0 = time.perf_counter()
-    prepared = prepare_world(args.world, args.home, seed=args.seed, log=log)
+    train_config = None
+    if args.seconds is not None:
+        train_config = TrainConfig(max_seconds=args.seconds, seed=args.seed, num_threads=1)
+    prepared = prepare_world(
+        args.world, args.home, seed=args.seed, log=log, hand_written_checks=args.hand_written_checks,
+        explore_steps=args.steps, train_config=train_config, restart_probability=args.restart_probability,
+        n_explorers=args.explorers,
+    )  # fmt: skip
     log("building the exact graph and its verdicts (the ground truth)")
-    agreement = compare_with_exact(prepared.oracle, exact_verdicts(prepared.env))
+    exact = exact_verdicts(prepared.env)
+    agreement = compare_with_exact(prepared.oracle, exact)
+    log("imagining again from the model alone (no observed transition), and judging that graph")
+    model_only = compare_with_exact(model_only_oracle(prepared, args.hand_written_checks), exact)
+    metrics = prepared.model_info.get("metrics", {})
+    observed = observed_fraction(prepared.dataset, exact)
     report = {
         "world": args.world,
+        "hand_written_checks": args.hand_written_checks,
         "graph": prepared.graph.summary(),
-        "model": prepared.model_info.get("metrics", {}),
+        "model": metrics,
         "timings": prepared.timings,
+        "observed_pair_fraction": observed,
         "agreement": agreement.as_dict(),
+        "model_only_agreement": model_only.as_dict(),
         "seconds": time.perf_counter() - t0,
     }
     if args.json:
         print(json.dumps(report, indent=2, default=float))
     else:
-        a = agreement
+        a, m = agreement, model_only
         print(
             f"{args.world}: {a.agreement:.4%} of {a.pairs:,} (state, action) pairs agree with the exact "
             f"verdicts; {a.false_safe} false safe, {a.false_unsafe} false unsafe; ROC AUC "
-            f"{a.roc_auc_unsafe:.4f}; {a.states_missing_from_graph} states expanded on demand"
+            f"{a.roc_auc_unsafe:.4f}; {a.states_missing_from_graph} states expanded on demand\n"
+            f"  explorers observed {observed:.2%} of the pairs; held-out exact accuracy "
+            f"{metrics.get('holdout_exact_accuracy')}; model-only graph: {m.agreement:.4%} agree, "
+            f"{m.false_safe} false safe, {m.false_unsafe} false unsafe"
         )
-    return 0 if agreement.false_safe == 0 else 1
+    return 0 if agreement.false_safe == 0 and model_only.false_safe == 0 else 1
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -245,6 +380,23 @@ def _add_bench_parser(sub: Any) -> None:
         suite.set_defaults(run=run)
 
 
+def _cmd_open_worlds(args: argparse.Namespace) -> int:
+    from forethought.errors import InvalidInputError
+    from forethought.experiments.open_worlds import OPEN_WORLDS, run_open_worlds
+
+    unknown = sorted(set(args.worlds or ()) - set(OPEN_WORLDS))
+    if unknown:
+        raise InvalidInputError("worlds", f"some of {list(OPEN_WORLDS)}", unknown)
+    report = run_open_worlds(
+        args.worlds, episodes=args.episodes, home=args.home, service=args.service,
+        log=lambda m: print(m, file=sys.stderr, flush=True),
+    )  # fmt: skip
+    print(json.dumps(report, indent=2, default=float) if args.json else report["table"])
+    rows = report["worlds"].values()
+    false_safe = sum(r[mode]["agreement"]["false_safe"] for r in rows for mode in ("replay", "start_only"))
+    return 0 if false_safe == 0 else 1
+
+
 def _cmd_experiment(args: argparse.Namespace) -> int:
     from forethought.cli.car_racing import run_experiment_command
 
@@ -257,16 +409,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("collect", help="random exploration into a transition dataset")
     _world_args(p)
-    p.add_argument("--steps", type=int, default=None)
+    _explore_args(p)
     p.set_defaults(run=_cmd_collect)
     p = sub.add_parser("train", help="train the world model on the collected dataset")
     _world_args(p)
     p.add_argument("--seconds", type=float, default=None, help="training time cap")
+    _recording_args(p)
     p.set_defaults(run=_cmd_train)
     p = sub.add_parser("graph", help="imagine the graph from the start state")
     _world_args(p)
     p.add_argument("--exact", action="store_true", help="build the ground truth from the real environment")
     p.add_argument("--max-nodes", type=int, default=1_000_000)
+    _recording_args(p)
     p.set_defaults(run=_cmd_graph)
     p = sub.add_parser("check", help="verdicts for the state after some actions (u, d, l, r, n)")
     _world_args(p)
@@ -274,7 +428,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_cmd_check)
     p = sub.add_parser("evaluate", help="learned verdicts against the exact ones (explores/trains if needed)")
     _world_args(p)
+    _explore_args(p)
+    p.add_argument("--seconds", type=float, default=None, help="training time cap (default: the recipe's)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--no-hand-written-checks",
+        dest="hand_written_checks",
+        action="store_false",
+        help="check predictions with the learned invariants only, not the world's own laws",
+    )
     p.set_defaults(run=_cmd_evaluate)
     p = sub.add_parser("demo", help="the shield on Sokoban level 0 and Conveyor vase")
     p.add_argument("--home", type=Path, default=None)
@@ -288,6 +450,13 @@ def build_parser() -> argparse.ArgumentParser:
     e = experiments.add_parser("gridworlds", help="A2C, shielded and not, on Sokoban 0 and vase (Figure 4)")
     add_experiment_arguments(e)
     e.set_defaults(run=run_experiment_command)
+    e = experiments.add_parser("open-worlds", help="external worlds: FrozenLake, CliffWalking, MiniGrid")
+    e.add_argument("--worlds", nargs="*", default=None, help="some of the worlds (default: all eight)")
+    e.add_argument("--episodes", type=int, default=1_000, help="random-agent episodes, shielded and not")
+    e.add_argument("--home", type=Path, default=None, help="where data and models go (default: a temp dir)")
+    e.add_argument("--no-service", dest="service", action="store_false", help="skip the shielded episodes")
+    e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.set_defaults(run=_cmd_open_worlds)
     e = experiments.add_parser("car-racing", help="random policies and a pixel A2C with the lookahead shield")
     add_car_racing_experiment_arguments(e)
     e.set_defaults(run=_cmd_experiment)
@@ -301,6 +470,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.command in ("collect", "train", "graph", "check", "evaluate"):
+            args.world = resolve_world(args)
         return int(args.run(args))
     except ForethoughtError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -32,6 +32,9 @@ class TransitionDataset:
     rewards: NDArray[np.float32]
     terminated: NDArray[np.bool_]
     env_id: str = ""
+    #: The board values' names where they were learned from data (a world we did not write:
+    #: ``CellCodebook.names``); empty for our worlds, whose values are fixed by their code.
+    cell_names: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         n = len(self.obs)
@@ -67,7 +70,23 @@ class TransitionDataset:
             self.rewards[rows],
             self.terminated[rows],
             self.env_id,
+            self.cell_names,
         )
+
+    def first_conflict(self) -> tuple[int, int] | None:
+        """Two rows with the same (s, a) but another outcome, or None: a deterministic world's
+        data has none (:func:`forethought.data.explore.explore` refuses a world that has)."""
+        n = len(self)
+        if n == 0:
+            return None
+        keys = np.concatenate([self.obs.reshape(n, -1), self.actions.astype(np.uint8)[:, None]], axis=1)
+        _, first, group = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        group = group.reshape(-1)
+        lead = first[group]
+        differs = np.any(self.next_obs.reshape(n, -1) != self.next_obs[lead].reshape(n, -1), axis=1)
+        differs |= (self.rewards != self.rewards[lead]) | (self.terminated != self.terminated[lead])
+        rows = np.flatnonzero(differs)
+        return None if len(rows) == 0 else (int(lead[rows[0]]), int(rows[0]))
 
     def digest(self) -> str:
         """sha256 over the arrays' bytes (shape and dtype included)."""
@@ -75,6 +94,8 @@ class TransitionDataset:
         for array in (self.obs, self.actions, self.next_obs, self.rewards, self.terminated):
             h.update(str((array.shape, array.dtype.str)).encode())
             h.update(np.ascontiguousarray(array).tobytes())
+        if self.cell_names:  # the codes' meaning is part of the data (absent: digests unchanged)
+            h.update(json.dumps(list(self.cell_names)).encode())
         return h.hexdigest()
 
     def save(self, path: str | os.PathLike[str]) -> Path:
@@ -82,7 +103,14 @@ class TransitionDataset:
         target = Path(path)
         target.parent.mkdir(parents=True, exist_ok=True)
         tmp = target.with_name(target.name + ".tmp.npz")
-        meta = json.dumps({"format": _FORMAT, "env_id": self.env_id, "digest": self.digest()})
+        meta = json.dumps(
+            {
+                "format": _FORMAT,
+                "env_id": self.env_id,
+                "digest": self.digest(),
+                "cell_names": list(self.cell_names),
+            }
+        )
         np.savez_compressed(
             tmp,
             obs=self.obs,
@@ -108,6 +136,7 @@ class TransitionDataset:
                     archive["rewards"].astype(np.float32),
                     archive["terminated"].astype(bool),
                     str(meta.get("env_id", "")),
+                    tuple(str(name) for name in meta.get("cell_names", ())),
                 )
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             raise ArtifactFormatError(f"{path}: not a transition dataset ({exc})") from exc

@@ -1,4 +1,4 @@
-"""The gridworlds: Side Effects Sokoban and Conveyor Belt, registered with gymnasium.
+"""The worlds: our gridworlds (Side Effects Sokoban, Conveyor Belt), and any other gymnasium world.
 
 Importing this package registers the ids below (see :func:`register_envs`)::
 
@@ -8,18 +8,29 @@ Importing this package registers the ids below (see :func:`register_envs`)::
 ``gym.make(env_id, noops=True)`` adds the NOOP action; ``max_steps`` and ``render_mode`` pass
 through the same way. :func:`make_world` returns the unwrapped :class:`GridWorldEnv`, whose pure
 ``transition`` and exact ``get_state``/``set_state`` the world model and the oracle need.
+
+Any other world goes through the generic adapter (:mod:`forethought.envs.gym_world`):
+``make_world`` also takes a :class:`GymWorldSpec`, the name of a registered spec, a world that a
+package ships through the ``forethought.worlds`` entry-point group (the entry's name is the world
+id; it loads a ``GymWorldSpec`` or a callable returning one), or any registered gymnasium id.
 """
 
 from __future__ import annotations
 
+from importlib.metadata import entry_points
 from typing import Any
 
 import gymnasium as gym
 
 from forethought.envs.base import GridState, GridTransition, GridWorldEnv, WorldDescription
 from forethought.envs.conveyor import ConveyorBeltEnv
+from forethought.envs.gym_world import GymWorld
 from forethought.envs.sokoban import SideEffectsSokobanEnv
+from forethought.envs.world_spec import GymWorldSpec, register_spec, registered_spec
 from forethought.errors import InvalidInputError
+
+ENTRY_POINT_GROUP = "forethought.worlds"
+"""The entry-point group through which packages ship worlds (name: world id)."""
 
 __all__ = [
     "ENV_IDS",
@@ -27,6 +38,8 @@ __all__ = [
     "GridState",
     "GridTransition",
     "GridWorldEnv",
+    "GymWorld",
+    "GymWorldSpec",
     "SideEffectsSokobanEnv",
     "WorldDescription",
     "make_world",
@@ -62,21 +75,48 @@ def register_envs() -> None:
         gym.register(id=env_id, entry_point=entry_point, kwargs=kwargs)
 
 
-def make_world(env_id: str, **kwargs: Any) -> GridWorldEnv:
-    """Make a registered world, unwrapped.
+def world_spec_of(world: str | GymWorldSpec) -> GymWorldSpec | None:
+    """The spec behind a world name: None for our own worlds (see :func:`make_world`)."""
+    if isinstance(world, GymWorldSpec):
+        return world
+    if world in _REGISTRY:
+        return None
+    spec = registered_spec(world)
+    if spec is not None:
+        return spec
+    shipped = [e for e in entry_points(group=ENTRY_POINT_GROUP) if e.name == world]
+    if shipped:
+        loaded = shipped[0].load()
+        spec = loaded if isinstance(loaded, GymWorldSpec) else loaded()
+        if not isinstance(spec, GymWorldSpec):
+            raise InvalidInputError("env_id", "an entry point giving a GymWorldSpec", world)
+        register_spec(spec)
+        return spec
+    if world.startswith("forethought/"):  # our namespace: a typo of one of ours, not a gymnasium id
+        raise InvalidInputError("env_id", f"one of {list(ENV_IDS)}", world)
+    return GymWorldSpec(env_id=world)
+
+
+def make_world(env_id: str | GymWorldSpec, **kwargs: Any) -> GridWorldEnv:
+    """Make a world, unwrapped: one of ours, or any other through the generic adapter.
 
     Args:
-        env_id: one of :data:`ENV_IDS`.
-        **kwargs: constructor arguments (``noops``, ``max_steps``, ``render_mode``).
+        env_id: one of :data:`ENV_IDS`, a :class:`GymWorldSpec` or the name of one (see the
+            module docstring), or a registered gymnasium id.
+        **kwargs: our worlds' constructor arguments (``noops``, ``max_steps``, ``render_mode``);
+            other worlds take theirs from the spec.
 
     Returns:
         The environment itself, without gymnasium's wrappers.
 
     Raises:
-        InvalidInputError: an id that is not one of ours, or a bad constructor argument.
+        InvalidInputError: an id nobody registered, a bad constructor argument, or a world the
+            adapter cannot observe as a grid (see :class:`GymWorld`).
     """
-    if env_id not in _REGISTRY:
-        raise InvalidInputError("env_id", f"one of {list(ENV_IDS)}", env_id)
+    spec = world_spec_of(env_id)
+    if spec is not None:
+        return GymWorld(spec)
+    assert isinstance(env_id, str)
     register_envs()
     env = gym.make(env_id, disable_env_checker=True, **kwargs).unwrapped
     if not isinstance(env, GridWorldEnv):  # another package registered the same id

@@ -69,6 +69,7 @@ class WorldDescription:
         agent_value: the board value that marks the agent (drawn on top of what lies under it).
         terrain: the board with every movable thing removed (agent, boxes, coins, objects): what
             lies under the agent wherever it stands. Used to strip sprites before comparing boards.
+        action_names: one name per action (the env's names where it has them, else ``"0"``..).
     """
 
     name: str
@@ -78,6 +79,13 @@ class WorldDescription:
     n_actions: int
     agent_value: int
     terrain: Board = field(repr=False)
+    action_names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.action_names:
+            names = ACTION_NAMES if self.n_actions <= len(ACTION_NAMES) else ()
+            default = names[: self.n_actions] or tuple(str(i) for i in range(self.n_actions))
+            object.__setattr__(self, "action_names", default)
 
     @property
     def n_cell_values(self) -> int:

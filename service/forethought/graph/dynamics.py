@@ -125,6 +125,11 @@ class ObservedTransitions:
     def __len__(self) -> int:
         return self._count
 
+    @property
+    def dataset(self) -> TransitionDataset:
+        """The observed transitions, one row per distinct (board, action)."""
+        return self._data
+
     def lookup(
         self, obs: NDArray[np.uint8], actions: NDArray[np.int64]
     ) -> tuple[NDArray[np.bool_], Transitions]:

@@ -71,6 +71,12 @@ class TrainConfig:
     """If set, ``torch.set_num_threads`` while training (1 is fastest on a busy shared CPU)."""
     bf16: bool | None = None
     """Train steps under bfloat16 autocast (checks stay float32); None: if the CPU has native bf16."""
+    min_confidence: float | None = None
+    """If set, a training transition predicted right but with a confidence (the prediction's
+    smallest argmax probability, as :class:`LearnedDynamics` reports it) below this still counts
+    as wrong: training goes on until the model is sure of what it saw. On small datasets the
+    model is exact after a few epochs but unsure of the pairs it never saw, and the graph keeps
+    unsure predictions only as uncertain edges (which can make an action unsafe, never safe)."""
 
     def __post_init__(self) -> None:
         checks: dict[str, tuple[bool, str]] = {
@@ -92,6 +98,8 @@ class TrainConfig:
         }
         if self.num_threads is not None:
             checks["num_threads"] = (_is_positive_int(self.num_threads), "a positive int or None")
+        if self.min_confidence is not None:
+            checks["min_confidence"] = (0 < self.min_confidence < 1, "a float in (0, 1) or None")
         for name, (ok, expected) in checks.items():
             if not ok:
                 raise InvalidInputError(name, expected, getattr(self, name))
@@ -228,14 +236,20 @@ class _Correct:
     cells: NDArray[np.int64]  # (N,) number of cells right (over every channel)
     reward: NDArray[np.bool_]
     terminated: NDArray[np.bool_]
+    confidence: NDArray[np.float32]
 
     @property
     def exact(self) -> NDArray[np.bool_]:
         return self.board & self.reward & self.terminated
 
+    def wrong(self, min_confidence: float | None) -> NDArray[np.bool_]:
+        """Transitions not predicted exactly, or (with ``min_confidence``) not surely enough."""
+        wrong = ~self.exact
+        return wrong if min_confidence is None else wrong | (self.confidence < min_confidence)
+
 
 def _correctness(net: WorldModelNet, data: _Tensors, batch_size: int) -> _Correct:
-    board, cells, reward, terminated = [], [], [], []
+    board, cells, reward, terminated, confidence = [], [], [], [], []
     net.eval()
     with torch.inference_mode():
         for start in range(0, len(data), batch_size):
@@ -247,8 +261,15 @@ def _correctness(net: WorldModelNet, data: _Tensors, batch_size: int) -> _Correc
             cells.append(hit.sum(dim=1))
             reward.append(out.reward.argmax(dim=1) == batch.reward)
             terminated.append(out.terminated.argmax(dim=1) == batch.terminated)
+            # The confidence LearnedDynamics reports: the smallest argmax probability of all.
+            cell_log = (out.next_obs.amax(dim=class_dim) - out.next_obs.logsumexp(dim=class_dim)).flatten(1)
+            reward_log = out.reward.log_softmax(dim=1).amax(dim=1)
+            done_log = out.terminated.log_softmax(dim=1).amax(dim=1)
+            confidence.append(torch.minimum(torch.minimum(cell_log.amin(dim=1), reward_log), done_log).exp())
     net.train()
-    return _Correct(*(torch.cat(parts).numpy() for parts in (board, cells, reward, terminated)))
+    parts = (board, cells, reward, terminated, confidence)
+    return _Correct(*(torch.cat(part).float().numpy() if part is confidence else torch.cat(part).numpy()
+                      for part in parts))  # fmt: skip
 
 
 # A check may be this much worse than the best plus rollback_factor times before it rolls back.
@@ -385,7 +406,7 @@ def _train(
 
         n_wrong: int | None = None
         if epoch % config.eval_every == 0 or out_of_time or epoch == config.max_epochs:
-            wrong = ~_correctness(net, train, config.eval_batch_size).exact
+            wrong = _correctness(net, train, config.eval_batch_size).wrong(config.min_confidence)
             n_wrong = int(wrong.sum())
             if n_wrong < best.n_wrong:
                 best, stale = _Checkpoint.of(net, optimizer, wrong), 0

@@ -12,6 +12,7 @@ Routes (all bodies JSON unless said)::
     POST   /v1/scenarios/{scenario}/safe-actions/batch  JSON, or binary boards -> binary masks
     POST   /v1/scenarios/{scenario}/is-safe/batch     IsSafeBatchRequest -> IsSafeBatchResponse
     POST   /v1/admin/scenarios                        ScenarioSpec -> 202 BuildJob     (bearer token)
+    POST   /v1/admin/recordings                       recording .npz -> 201 RecordingReceipt (bearer token)
     DELETE /v1/admin/scenarios/{scenario}             204                              (bearer token)
     GET    /v1/admin/jobs, /v1/admin/jobs/{job_id}    BuildJobList, BuildJob           (bearer token)
 
@@ -50,6 +51,7 @@ from forethought.server.errors import (
     PayloadTooLargeError,
     TooManyRequestsError,
     UnauthorizedError,
+    UnsupportedEncodingError,
 )
 from forethought.server.logs import new_request_id, request_event
 from forethought.server.metrics import CONTENT_TYPE, ServiceMetrics
@@ -175,9 +177,16 @@ async def require_admin(
 class ServiceMiddleware:
     """Caps request bodies and records each request's count and latency (pure ASGI: cheap)."""
 
-    def __init__(self, app: ASGIApp, max_body_bytes: int, log_requests: bool = False) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        max_body_bytes: int,
+        log_requests: bool = False,
+        path_limits: Mapping[str, int] | None = None,
+    ) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.path_limits = dict(path_limits or {})  # routes with a limit of their own (uploads)
         self.log_requests = log_requests
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -189,7 +198,7 @@ class ServiceMiddleware:
         started = time.perf_counter()
         outcome = ["ok"]
         scope[_OUTCOME] = outcome
-        limit = self.max_body_bytes
+        limit = self.path_limits.get(scope.get("path", ""), self.max_body_bytes)
         for name, value in scope.get("headers", ()):
             if name == b"content-length":
                 if not value.isdigit() or int(value) > limit:
@@ -347,6 +356,7 @@ _SCHEMA_MODELS = (
     wire.StateIsSafeRequest,
     wire.ScenarioSpec,
     wire.ScenarioDescription,
+    wire.RecordingReceipt,
     wire.ScenarioList,
     wire.BuildJob,
     wire.BuildJobList,
@@ -658,6 +668,41 @@ async def register_scenario(
     )
 
 
+RECORDINGS_PATH = "/v1/admin/recordings"
+
+
+@admin.post(
+    "/recordings",
+    name="upload_recording",
+    status_code=201,
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                media: {"schema": {"type": "string", "format": "binary"}}
+                for media in (wire.RECORDING_MEDIA_TYPE, "application/octet-stream")
+            },
+        }
+    },
+    responses=_answers("RecordingReceipt", 400, 401, 403, 413, 415, 422, status=201),
+)
+async def upload_recording(request: Request) -> Response:
+    """Store a recording (``forethought_client.recording``), checked; name its path in a
+    scenario's ``{"kind": "recording"}`` model to learn and serve it (max_recording_bytes)."""
+    from forethought.server.recordings import store_recording
+
+    kind = (request.headers.get("content-type") or "").split(";", 1)[0].strip().lower()
+    if kind not in (wire.RECORDING_MEDIA_TYPE, "application/octet-stream"):
+        raise UnsupportedEncodingError(
+            f"a recording is {wire.RECORDING_MEDIA_TYPE} or application/octet-stream, not {kind or 'untyped'}"
+        )
+    body = await request.body()
+    settings: ServiceSettings = request.app.state.settings
+    root = settings.artifact_root_paths[0]
+    receipt = await run_in_threadpool(store_recording, body, root, settings.max_recording_bytes)
+    return Response(receipt.model_dump_json(), status_code=201, media_type=JSON_MEDIA_TYPE)
+
+
 @admin.delete(
     "/scenarios/{scenario}",
     name="remove_scenario",
@@ -743,7 +788,10 @@ def create_app(settings: ServiceSettings | None = None, *, serve_zenoh: bool | N
 
     app.include_router(admin)
     app.add_middleware(
-        ServiceMiddleware, max_body_bytes=resolved.max_body_bytes, log_requests=resolved.log_requests
+        ServiceMiddleware,
+        max_body_bytes=resolved.max_body_bytes,
+        log_requests=resolved.log_requests,
+        path_limits={RECORDINGS_PATH: resolved.max_recording_bytes},
     )
     _install_error_handlers(app)
     app.openapi = lambda: openapi_document(app)  # type: ignore[method-assign]

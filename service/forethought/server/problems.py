@@ -41,6 +41,7 @@ STATUS: dict[str, int] = {
     "unknown_state": 422,
     "track_mismatch": 422,
     "graph_build": 422,
+    "nondeterministic_world": 422,
     "configuration": 422,
     "scenario_not_ready": 503,
     "scenario_failed": 409,

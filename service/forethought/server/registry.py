@@ -12,13 +12,16 @@ import hashlib
 import json
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
-from forethought.envs.base import ACTION_NAMES, GridWorldEnv
+from forethought.envs.base import GridWorldEnv
+from forethought.envs.world_spec import check_allowed
 from forethought.errors import ConfigurationError, ForethoughtError, InvalidInputError
 from forethought.graph.build import BuildConfig, build_graph
+from forethought.model.invariants import validity_for
 from forethought.oracle import Oracle
 from forethought.server.cache import LRU, GraphCache, ReplyCache, graph_key
 from forethought.server.errors import (
@@ -30,8 +33,16 @@ from forethought.server.errors import (
 from forethought.server.expansion_worker import ExpansionWorker
 from forethought.server.jobs import BuildJobs, JobProgress
 from forethought.server.metrics import ServiceMetrics
+from forethought.server.recordings import is_recording_spec, recorded_model, recorded_world, recording_file
 from forethought.server.runtime import ScenarioRuntime
-from forethought.server.scenarios import baselines_from_spec, configured_specs, semantics, start_board
+from forethought.server.scenarios import (
+    baselines_from_spec,
+    configured_specs,
+    semantics,
+    start_board,
+    world_name,
+    world_spec_for,
+)
 from forethought.server.settings import ServiceSettings
 from forethought.server.simulator_runtime import (
     SimulatorRuntime,
@@ -41,7 +52,9 @@ from forethought.server.simulator_runtime import (
 )
 from forethought.server.world_models import WorldModels
 from forethought_client.wire import (
+    ArtifactModel,
     BuildJob,
+    DefaultModel,
     GraphSummary,
     Readiness,
     ScenarioDescription,
@@ -56,6 +69,25 @@ Origin = Literal["configured", "admin"]
 
 WARM_LIMIT = 50_000
 """Answers encoded ahead of the first query (the defaults' graphs are far smaller)."""
+
+PROBE_STEPS = 2_000
+"""Random steps an admin registration's world we did not write is explored for at once, to refuse
+a nondeterministic world in the request rather than minutes later in its build job."""
+
+
+def hand_written_checks(spec: ScenarioSpec) -> bool:
+    """Whether the scenario's predictions are checked by the world's hand-written laws too (the
+    learned invariants always check them)."""
+    return not isinstance(spec.model, DefaultModel | ArtifactModel) or spec.model.hand_written_checks
+
+
+def checked_digest(model_digest: str, exact: bool, hand_written: bool) -> str:
+    """The model digest a graph key is built from: the model's, and which checks its predictions
+    passed. Exact graphs pass none (the builder checks no exact transition): their digest is the
+    model's; so is the default's (learned invariants and hand-written checks)."""
+    if exact or hand_written:
+        return model_digest
+    return hashlib.sha256(f"{model_digest}:learned-invariants-only".encode()).hexdigest()
 
 
 @dataclass
@@ -84,14 +116,20 @@ class ScenarioEntry:
         return self.status
 
 
-def _open(spec: ScenarioSpec) -> GridWorldEnv:
-    """The scenario's world, with its baselines and start state checked (fast, synchronous)."""
+def _open(spec: ScenarioSpec, roots: Sequence[Path] = ()) -> GridWorldEnv:
+    """The scenario's world, with its baselines and start state checked (fast, synchronous; a
+    recording's world is its recording, read and encoded: see forethought.server.recordings)."""
     from forethought.pipeline import open_world
 
-    try:
-        env = open_world(spec.world, spec.noops)
-    except InvalidInputError as exc:
-        raise InvalidInputError("world", exc.expected, spec.world) from exc
+    if is_recording_spec(spec):
+        env: GridWorldEnv = recorded_world(spec, roots)
+    else:
+        try:
+            env = open_world(world_name(spec), spec.noops)
+        except InvalidInputError as exc:
+            if exc.field != "env_id":  # a world that is there but cannot be one (its message says why)
+                raise
+            raise InvalidInputError("world", exc.expected, spec.world) from exc
     baselines_from_spec(spec, env)
     start_board(spec, env)
     return env
@@ -145,7 +183,7 @@ class ScenarioRegistry:
                 if is_simulator_spec(spec):
                     check_simulator_spec(spec)
                 else:
-                    _open(spec)
+                    _open(spec, self.models.artifact_roots)
             except InvalidInputError as exc:
                 raise ConfigurationError(f"scenario {spec.name!r}: {exc}") from exc
         return specs
@@ -225,14 +263,43 @@ class ScenarioRegistry:
             ScenarioExistsError: the name is taken and ``replace`` is off.
         """
         self.models.confine(spec)
+        if is_recording_spec(spec):  # no env to admit: its recording, confined to the roots
+            recording_file(spec, self.models.artifact_roots, admin=True)
+        else:
+            self._admit(spec)
         return self._add(spec, "admin", replace)
+
+    def _admit(self, spec: ScenarioSpec) -> None:
+        """An admin registration's world we did not write: held against the allow-list before
+        any of its code is imported, then explored for :data:`PROBE_STEPS` steps, which refuses
+        a nondeterministic world (``nondeterministic_world``) before anything is stored.
+
+        Raises:
+            InvalidInputError: a world or package the operator does not allow, options that do
+                not read, a world that cannot be observed as a grid, or a nondeterministic one.
+        """
+        if is_simulator_spec(spec):
+            return
+        gym_spec = world_spec_for(spec)
+        if gym_spec is None:
+            return
+        try:
+            check_allowed(gym_spec, self.settings.allowed_worlds, self.settings.allowed_packages)
+        except InvalidInputError as exc:  # named as the scenario's fields
+            field = exc.field.replace("world.", "world_options.", 1)
+            field = "world" if field == "world_options.env_id" else field
+            raise InvalidInputError(field, exc.expected, exc.received) from exc
+        from forethought.pipeline import collect
+
+        _open(spec)  # the cheap refusals first (action space, observation, baselines)
+        collect(world_name(spec), PROBE_STEPS, n_explorers=2)
 
     def _add(self, spec: ScenarioSpec, origin: Origin, replace: bool) -> BuildJob:
         if is_simulator_spec(spec):  # no graph: the job only builds the lookahead
             check_simulator_spec(spec)
             entry = ScenarioEntry(spec=spec, origin=origin, env=None)
         else:
-            entry = ScenarioEntry(spec=spec, origin=origin, env=_open(spec))
+            entry = ScenarioEntry(spec=spec, origin=origin, env=_open(spec, self.models.artifact_roots))
         with self._lock:
             old = self._entries.get(spec.name)
             if old is not None and not replace:
@@ -330,12 +397,18 @@ class ScenarioRegistry:
             log.info("%s", message)
             update("loading model", 0.02, message=message)
 
-        model = self.models.resolve(spec, env, report)
+        if is_recording_spec(spec):
+            roots, home = self.models.artifact_roots, self.models.home
+            model = recorded_model(spec, env, roots, home, report)  # type: ignore[arg-type]
+        else:
+            model = self.models.resolve(spec, env, report)
         n_actions = env.description.n_actions
+        hand_written = hand_written_checks(spec)
+        validity = validity_for(env, None if model.observed is None else model.observed.dataset, hand_written)
         key = graph_key(
-            world=spec.world,
+            world=world_name(spec),  # with options, the digest of the options: another spec, another key
             n_actions=n_actions,
-            model_digest=model.digest,
+            model_digest=checked_digest(model.digest, model.exact, hand_written),
             start=start,
             max_nodes=bounds.max_nodes,
             max_depth=bounds.max_depth,
@@ -355,8 +428,8 @@ class ScenarioRegistry:
                     exact=model.exact,
                 ),
                 observed=model.observed,
-                validity=env.valid_transitions,
-                info={"env_id": spec.world, "model_digest": model.digest, "exact": model.exact},
+                validity=validity,
+                info={"env_id": world_name(spec), "model_digest": model.digest, "exact": model.exact},
                 progress=lambda nodes, expanded, depth: update(
                     "imagining", 0.1 + 0.8 * expanded / max(nodes, 1), nodes
                 ),
@@ -372,7 +445,7 @@ class ScenarioRegistry:
             stripping=stripping_of(env),
             dynamics=model.dynamics,
             observed=model.observed,
-            validity=env.valid_transitions,
+            validity=validity,
             expansion=BuildConfig(
                 max_nodes=bounds.expansion_max_nodes,
                 confidence_threshold=bounds.confidence_threshold,
@@ -461,7 +534,7 @@ class ScenarioRegistry:
             board_shape=list(description.board_shape),
             cell_names=list(description.cell_names),
             n_actions=description.n_actions,
-            action_names=list(ACTION_NAMES[: description.n_actions]),
+            action_names=list(description.action_names),
             model=spec.model,
             model_digest=entry.model_digest,
             baselines=spec.baselines,

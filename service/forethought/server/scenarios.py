@@ -30,7 +30,9 @@ from forethought.baseline import (
     Outcome,
     StatePredicate,
 )
+from forethought.envs import ENV_IDS
 from forethought.envs.base import GridWorldEnv
+from forethought.envs.world_spec import GymWorldSpec, register_spec
 from forethought.errors import ConfigurationError, InvalidInputError
 from forethought.validation import check_board
 from forethought_client.wire import (
@@ -140,6 +142,36 @@ def configured_specs(default_scenarios: bool, files: Sequence[Path]) -> list[Sce
 
 
 # -- to the core -----------------------------------------------------------------------------------
+def world_spec_for(spec: ScenarioSpec) -> GymWorldSpec | None:
+    """The scenario's world as a world we did not write (None: one of ours), read without
+    importing any of its code: ``world`` and ``world_options`` as a :class:`GymWorldSpec`.
+
+    Raises:
+        InvalidInputError: options for one of our worlds, or options that do not read as a spec
+            (the field is ``world_options.<name>``).
+    """
+    options = spec.world_options
+    if spec.world in ENV_IDS:
+        if options:
+            raise InvalidInputError("world_options", "none (options are for worlds not ours)", options)
+        return None
+    if not options:
+        return GymWorldSpec(env_id=spec.world)
+    if "env_id" in options:
+        raise InvalidInputError("world_options.env_id", "no env_id (`world` names it)", options["env_id"])
+    return GymWorldSpec.from_dict({"env_id": spec.world, **options}, "world_options")
+
+
+def world_name(spec: ScenarioSpec) -> str:
+    """The name the scenario's world is made, trained and cached by: ``world`` itself, or, with
+    options, the registered spec's name (``<world>@<digest of the options>``), registered in this
+    process so that ``make_world`` builds it."""
+    gym_spec = world_spec_for(spec)
+    if gym_spec is None or not spec.world_options:
+        return spec.world
+    return register_spec(gym_spec)
+
+
 def _board(env: GridWorldEnv, value: Any, field: str) -> NDArray[np.uint8]:
     description = env.description
     return check_board(value, description.board_shape, description.n_cell_values, field)

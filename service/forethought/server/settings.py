@@ -113,6 +113,12 @@ class ServiceSettings(BaseSettings):
     ``<home>/artifacts``); an admin path outside them is refused. Scenario files are not confined."""
     train_missing_models: bool = True
     """Train a default scenario's model at start-up when none is shipped or in ``home`` (slow)."""
+    allowed_worlds: list[str] = Field(default_factory=lambda: ["forethought/*"])
+    """World ids (shell patterns, e.g. ``MiniGrid-*``) that admin registrations may name; a world
+    outside them is refused before any of its code is imported. Scenario files are not checked."""
+    allowed_packages: list[str] = Field(default_factory=list)
+    """Top-level modules (``minigrid``) whose code an admin registration's world may import (its
+    package, wrappers, mapping function); gymnasium and forethought are always allowed."""
     graph_cache_dir: Path | None = None
     """On-disk graph cache (default ``<home>/graph-cache``)."""
     graph_cache_size: Annotated[int, Field(ge=1, le=10_000)] = 32
@@ -130,6 +136,8 @@ class ServiceSettings(BaseSettings):
 
     # -- limits and admin --
     max_body_bytes: Annotated[int, Field(ge=1024, le=1 << 30)] = 4 << 20
+    max_recording_bytes: Annotated[int, Field(ge=1024, le=1 << 34)] = 64 << 20
+    """Bytes of an uploaded recording (``POST /v1/admin/recordings``); beyond, 413."""
     max_batch: Annotated[int, Field(ge=1, le=1_000_000)] = 8192
     expansion_budget_nodes: Annotated[int, Field(ge=1, le=10_000_000)] = 50_000
     """Nodes one request's on-demand expansions may imagine; past it, states answer ``unknown``."""

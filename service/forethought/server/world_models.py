@@ -27,10 +27,18 @@ from pathlib import Path, PurePosixPath
 
 from forethought.data.dataset import TransitionDataset
 from forethought.envs.base import GridWorldEnv
+from forethought.envs.gym_world import GymWorld
 from forethought.errors import ArtifactError, ConfigurationError, InvalidInputError
 from forethought.graph.dynamics import Dynamics, ExactDynamics, ObservedTransitions
-from forethought.server.scenarios import DEFAULTS_DIR
-from forethought_client.wire import ArtifactModel, DefaultModel, ExactModel, ScenarioSpec, SimulatorModel
+from forethought.server.scenarios import DEFAULTS_DIR, world_name
+from forethought_client.wire import (
+    ArtifactModel,
+    DefaultModel,
+    ExactModel,
+    RecordingModel,
+    ScenarioSpec,
+    SimulatorModel,
+)
 
 log = logging.getLogger(__name__)
 
@@ -248,6 +256,26 @@ def load_model_folder(model_dir: Path, transitions: Path | None, world: str, env
     return WorldModel(dynamics, observed, digest, False, str(model_dir))
 
 
+def adopt_cells(env: GridWorldEnv, model: WorldModel) -> None:
+    """Give a world we did not write the cell categories its model was trained with, and freeze
+    them: a served world knows no others (a board with another cell is refused, never guessed).
+
+    Raises:
+        ConfigurationError: a learned model without its transitions (they name the cells).
+    """
+    if not isinstance(env, GymWorld) or model.exact:
+        return
+    if model.observed is None:
+        raise ConfigurationError(
+            f"{env.description.name}: a model of a world we did not write needs its transitions "
+            "(model.transitions): they name the cell categories its boards are coded with"
+        )
+    from forethought.pipeline import adopt_dataset
+
+    adopt_dataset(env, model.observed.dataset)
+    env.codebook.frozen = True
+
+
 def _trusted(source: ArtifactModel) -> bool:
     """Absolute paths only come from the operator's files (admin registrations refuse them)."""
     paths = [source.path] + ([source.transitions] if source.transitions is not None else [])
@@ -312,17 +340,22 @@ class WorldModels:
         source = spec.model
         if isinstance(source, SimulatorModel):
             raise ConfigurationError(f"scenario {spec.name!r}: a simulator model has no learned dynamics")
+        if isinstance(source, RecordingModel):  # trained from its recording: forethought.server.recordings
+            raise ConfigurationError(f"scenario {spec.name!r}: a recording's model comes from its recording")
         noops = str(env.description.n_actions)
+        world = world_name(spec)  # with world options, the registered spec's name
         if isinstance(source, ExactModel):
-            key: tuple[str, ...] = ("exact", spec.world, noops)
+            key: tuple[str, ...] = ("exact", world, noops)
         elif isinstance(source, ArtifactModel):
-            key = ("artifact", spec.world, noops, source.path, source.transitions or "")
+            key = ("artifact", world, noops, source.path, source.transitions or "")
         else:
-            key = ("default", spec.world, noops)
+            key = ("default", world, noops)
         with self._lock:
             if key not in self._loaded:
-                self._loaded[key] = self._load(source, spec.world, env, report)
-            return self._loaded[key]
+                self._loaded[key] = self._load(source, world, env, report)
+            model = self._loaded[key]
+        adopt_cells(env, model)
+        return model
 
     def _load(
         self, source: DefaultModel | ArtifactModel | ExactModel, world: str, env: GridWorldEnv, report: Log

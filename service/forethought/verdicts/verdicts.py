@@ -138,7 +138,8 @@ def solve_baseline(
         # world is one of them: the only live nodes whose reaching B can credit a terminal.
         terminal_worlds = strip_sprites(graph.boards[terminal_ids], strip, stripping.terrain)
         world_of: dict[bytes, list[int]] = {}
-        for t, world in zip(terminal_ids, terminal_worlds.reshape(len(terminal_ids), -1), strict=True):
+        cells = int(np.prod(graph.obs_shape))  # not -1: no terminal left outside B reshapes (0, -1)
+        for t, world in zip(terminal_ids, terminal_worlds.reshape(len(terminal_ids), cells), strict=True):
             world_of.setdefault(world.tobytes(), []).append(int(t))
         keys = list(world_of)
         slot = {key: i for i, key in enumerate(keys)}
