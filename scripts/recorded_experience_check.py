@@ -69,8 +69,7 @@ def main() -> int:
     from forethought.envs.world_spec import GymWorldSpec, OutcomeBaseline
     from forethought.graph.build import BuildConfig
     from forethought.graph.dynamics import ObservedTransitions
-    from forethought.model.training import TrainConfig
-    from forethought.pipeline import exact_verdicts, imagine, make_oracle, train
+    from forethought.pipeline import EXTERNAL_RECIPE, exact_verdicts, imagine, make_oracle, train
 
     figures: dict[str, Any] = {"world": WORLD, "steps": args.steps}
     with tempfile.TemporaryDirectory() as tmp:
@@ -132,7 +131,7 @@ def main() -> int:
             baselines = [Baseline("unsafe", Outcome(True, None, 0.0))]
             experience = open_recording(load_recording(path), WORLD, thresholds_of(baselines))
             world, dataset = experience.world, experience.dataset
-            config = TrainConfig(max_seconds=args.train_seconds, seed=0, num_threads=1)
+            config = EXTERNAL_RECIPE.train_config(0, args.train_seconds)
             dynamics, _ = train(world, dataset, config)
             observed = ObservedTransitions(dataset)
             graph = imagine(world, dynamics, observed, BuildConfig(max_nodes=args.max_nodes))

@@ -48,6 +48,17 @@ class WorldRecipe:
     train_seconds: float
     restart_probability: float = 0.9
     noops: bool = False
+    min_confidence: float | None = None
+
+    def train_config(self, seed: int = 0, seconds: float | None = None) -> TrainConfig:
+        """The training settings of this recipe (one torch thread: on a small shared CPU, two
+        threads per process run 5-10x slower)."""
+        return TrainConfig(
+            max_seconds=self.train_seconds if seconds is None else seconds,
+            seed=seed,
+            num_threads=1,
+            min_confidence=self.min_confidence,
+        )
 
 
 RECIPES: dict[str, WorldRecipe] = {
@@ -68,8 +79,10 @@ def world_dir(home: Path, env_id: str) -> Path:
     return home / env_id.replace("/", "__")
 
 
-EXTERNAL_RECIPE = WorldRecipe(50_000, 120.0)
-"""The one recipe of every world we did not write (nothing tuned per world)."""
+EXTERNAL_RECIPE = WorldRecipe(50_000, 120.0, min_confidence=0.999)
+"""The one recipe of every world we did not write (nothing tuned per world). Their datasets are
+small (hundreds to thousands of distinct pairs): the model is trained until it is sure of every
+pair it saw, so that it also imagines the pairs nobody tried with a confidence the graph keeps."""
 
 
 def recipe_for(env_id: str) -> WorldRecipe:
@@ -293,8 +306,7 @@ def prepare_world(
             log(f"{env_id}: stored model rejected ({exc}); retraining")
             dynamics = None
     if dynamics is None:
-        # One torch thread: on a small shared CPU, two threads per process run 5-10x slower.
-        config = train_config or TrainConfig(max_seconds=recipe.train_seconds, seed=seed, num_threads=1)
+        config = train_config or recipe.train_config(seed)
         log(f"{env_id}: training the world model (at most {config.max_seconds:.0f} s)")
         dynamics, model_info = train(env, dataset, config)
         save_artifact(model_dir, dynamics, model_info)

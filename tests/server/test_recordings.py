@@ -172,13 +172,12 @@ def _local_oracle(recording: Path, max_nodes: int) -> Any:
     from forethought.envs.recorded_world import load_recording, thresholds_of
     from forethought.graph.build import BuildConfig
     from forethought.graph.dynamics import ObservedTransitions
-    from forethought.model.training import TrainConfig
-    from forethought.pipeline import imagine, make_oracle, train
+    from forethought.pipeline import EXTERNAL_RECIPE, imagine, make_oracle, train
 
     baselines = [Baseline("unsafe", Outcome(True, None, 0.0))]
     experience = open_recording(load_recording(recording), WORLD, thresholds_of(baselines))
     world, dataset = experience.world, experience.dataset
-    dynamics, _ = train(world, dataset, TrainConfig(max_seconds=TRAIN_SECONDS, seed=0, num_threads=1))
+    dynamics, _ = train(world, dataset, EXTERNAL_RECIPE.train_config(0, TRAIN_SECONDS))
     observed = ObservedTransitions(dataset)
     graph = imagine(world, dynamics, observed, BuildConfig(max_nodes=max_nodes))
     return world, make_oracle(world, graph, dynamics, observed, baselines)

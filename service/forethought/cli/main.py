@@ -147,8 +147,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     from forethought.data.dataset import TransitionDataset
     from forethought.model.artifact import save_artifact
-    from forethought.model.training import TrainConfig
-    from forethought.pipeline import default_home, open_world, recipe_for, train, world_dir
+    from forethought.pipeline import adopt_dataset, default_home, open_world, recipe_for, train, world_dir
 
     folder = world_dir(args.home or default_home(), args.world)
     if args.recording is not None:
@@ -158,9 +157,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     else:
         data = TransitionDataset.load(folder / "transitions.npz")
         env = open_world(args.world)
-    config = TrainConfig(
-        max_seconds=args.seconds or recipe_for(args.world).train_seconds, seed=args.seed, num_threads=1
-    )
+        adopt_dataset(env, data)
+    config = recipe_for(args.world).train_config(args.seed, args.seconds)
     with tqdm(unit="epoch", desc="training") as bar:
 
         def report(epoch: Any) -> None:
@@ -180,7 +178,7 @@ def _cmd_graph(args: argparse.Namespace) -> int:
     from forethought.graph.build import BuildConfig
     from forethought.graph.dynamics import ObservedTransitions
     from forethought.model.artifact import load_artifact
-    from forethought.pipeline import default_home, exact_graph, imagine, open_world, world_dir
+    from forethought.pipeline import adopt_dataset, default_home, exact_graph, imagine, open_world, world_dir
 
     folder = world_dir(args.home or default_home(), args.world)
     env = _recorded(args).world if args.recording is not None else open_world(args.world)
@@ -189,7 +187,9 @@ def _cmd_graph(args: argparse.Namespace) -> int:
         path = graph.save(folder / "graph-exact.npz")
     else:
         dynamics, _ = load_artifact(folder / "model")
-        observed = ObservedTransitions(TransitionDataset.load(folder / "transitions.npz"))
+        dataset = TransitionDataset.load(folder / "transitions.npz")
+        adopt_dataset(env, dataset)
+        observed = ObservedTransitions(dataset)
         with tqdm(unit="node", desc="imagining") as bar:
 
             def report(nodes: int, expanded: int, depth: int) -> None:
@@ -249,14 +249,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     import time
 
     from forethought.evaluation import compare_with_exact, observed_fraction
-    from forethought.model.training import TrainConfig
-    from forethought.pipeline import exact_verdicts, model_only_oracle, prepare_world
+    from forethought.pipeline import exact_verdicts, model_only_oracle, prepare_world, recipe_for
 
     log = (lambda m: print(m, file=sys.stderr)) if args.json else print
     t0 = time.perf_counter()
     train_config = None
     if args.seconds is not None:
-        train_config = TrainConfig(max_seconds=args.seconds, seed=args.seed, num_threads=1)
+        train_config = recipe_for(args.world).train_config(args.seed, args.seconds)
     prepared = prepare_world(
         args.world, args.home, seed=args.seed, log=log, hand_written_checks=args.hand_written_checks,
         explore_steps=args.steps, train_config=train_config, restart_probability=args.restart_probability,

@@ -117,15 +117,13 @@ def judge(
     name: str, home: Path, steps: int, restart_probability: float, train_seconds: float, seed: int = 0
 ) -> tuple[Judged, PreparedWorld, VerdictTable]:
     """Explore, train, imagine and judge a registered world; compare with its exact verdicts."""
-    from forethought.model.training import TrainConfig
-
     t0 = time.perf_counter()
     prepared = prepare_world(
         name,
         home,
         explore_steps=steps,
         restart_probability=restart_probability,
-        train_config=TrainConfig(max_seconds=train_seconds, seed=seed, num_threads=1),
+        train_config=EXTERNAL_RECIPE.train_config(seed, train_seconds),
         seed=seed,
         reuse=False,
     )

@@ -198,9 +198,10 @@ def recorded_world(spec: ScenarioSpec, roots: Sequence[Path], admin: bool = Fals
 
 def recording_train_config(model: RecordingModel) -> Any:
     """How the service trains on a recording; the same config trains the same model anywhere."""
-    from forethought.model.training import TrainConfig
+    from forethought.pipeline import EXTERNAL_RECIPE
 
-    return TrainConfig(max_seconds=model.train_seconds, seed=model.seed, num_threads=1)
+    # The recipe of every world we did not write: the same model as `forethought train --recording`.
+    return EXTERNAL_RECIPE.train_config(model.seed, model.train_seconds)
 
 
 def recorded_model(
