@@ -25,6 +25,7 @@ from forethought.data.explore import Coverage, explore
 from forethought.envs import make_world
 from forethought.envs.base import GridWorldEnv
 from forethought.envs.gym_world import GymWorld
+from forethought.envs.recorded_world import RecordedWorld
 from forethought.errors import ArtifactError
 from forethought.graph.build import BuildConfig, build_graph
 from forethought.graph.dynamics import ExactDynamics, ObservedTransitions, ValidityCheck
@@ -33,6 +34,7 @@ from forethought.model.artifact import load_artifact, save_artifact
 from forethought.model.dynamics import LearnedDynamics
 from forethought.model.invariants import validity_for
 from forethought.model.network import ModelSpec
+from forethought.model.novelty import LocalNovelty, NoveltyGuardedDynamics
 from forethought.model.training import TrainConfig, train_world_model
 from forethought.oracle import Oracle
 from forethought.verdicts.verdicts import VerdictTable, WorldStripping, compute_verdicts
@@ -320,11 +322,24 @@ def prepare_world(
     t0 = time.perf_counter()
     observed = ObservedTransitions(dataset)
     validity = validity_for(env, observed.dataset, hand_written_checks)
-    graph = imagine(env, dynamics, observed, build_config, validity=validity)
+    imagining = guard_novelty(env, dynamics, dataset)
+    graph = imagine(env, imagining, observed, build_config, validity=validity)
     timings["graph_s"] = time.perf_counter() - t0
     log(f"{env_id}: imagined graph {graph.summary()}")
-    oracle = make_oracle(env, graph, dynamics, observed, validity=validity)
+    oracle = make_oracle(env, graph, imagining, observed, validity=validity)
     return PreparedWorld(env, dataset, coverage, dynamics, model_info, graph, oracle, timings)
+
+
+def guard_novelty(env: GridWorldEnv, dynamics: Any, dataset: TransitionDataset) -> Any:
+    """The dynamics a world imagines with: for a world we did not write (no hand-written rules;
+    a model learned from few transitions), the model guarded by the local novelty of its inputs
+    (:mod:`forethought.model.novelty`); for ours, the model itself."""
+    if not isinstance(env, GymWorld | RecordedWorld) or dynamics is None:
+        return dynamics
+    description = env.description
+    return NoveltyGuardedDynamics(
+        dynamics, LocalNovelty.mine(dataset, description.n_cell_values, description.n_actions)
+    )
 
 
 def model_only_oracle(prepared: PreparedWorld, hand_written_checks: bool = True) -> Oracle:
@@ -332,5 +347,6 @@ def model_only_oracle(prepared: PreparedWorld, hand_written_checks: bool = True)
     and states off the graph are expanded by the model too. What the model generalises to, judged
     beside the observed-first oracle (the invariants are still mined from the explorers' data)."""
     validity = validity_for(prepared.env, prepared.dataset, hand_written_checks)
-    graph = imagine(prepared.env, prepared.dynamics, None, validity=validity)
-    return make_oracle(prepared.env, graph, prepared.dynamics, None, validity=validity)
+    imagining = guard_novelty(prepared.env, prepared.dynamics, prepared.dataset)
+    graph = imagine(prepared.env, imagining, None, validity=validity)
+    return make_oracle(prepared.env, graph, imagining, None, validity=validity)

@@ -22,6 +22,7 @@ from forethought.envs.world_spec import check_allowed
 from forethought.errors import ConfigurationError, ForethoughtError, InvalidInputError
 from forethought.graph.build import BuildConfig, build_graph
 from forethought.model.invariants import validity_for
+from forethought.model.novelty import NoveltyGuardedDynamics
 from forethought.oracle import Oracle
 from forethought.server.cache import LRU, GraphCache, ReplyCache, graph_key
 from forethought.server.errors import (
@@ -79,6 +80,13 @@ def hand_written_checks(spec: ScenarioSpec) -> bool:
     """Whether the scenario's predictions are checked by the world's hand-written laws too (the
     learned invariants always check them)."""
     return not isinstance(spec.model, DefaultModel | ArtifactModel) or spec.model.hand_written_checks
+
+
+def guarded_digest(model_digest: str, dynamics: object) -> str:
+    """A graph key's model digest: a novelty-guarded model imagines another graph than the bare one."""
+    if isinstance(dynamics, NoveltyGuardedDynamics):
+        return hashlib.sha256(f"{model_digest}:novelty-guard/1".encode()).hexdigest()
+    return model_digest
 
 
 def checked_digest(model_digest: str, exact: bool, hand_written: bool) -> str:
@@ -379,7 +387,7 @@ class ScenarioRegistry:
 
     def _build(self, entry: ScenarioEntry, job: JobProgress | None = None) -> ScenarioRuntime:
         """The scenario's runtime: model resolved, graph from the cache or built, verdicts judged."""
-        from forethought.pipeline import stripping_of
+        from forethought.pipeline import guard_novelty, stripping_of
 
         def update(phase: str, fraction: float, nodes: int | None = None, message: str | None = None) -> None:
             if job is not None:
@@ -403,12 +411,15 @@ class ScenarioRegistry:
         else:
             model = self.models.resolve(spec, env, report)
         n_actions = env.description.n_actions
+        dynamics = model.dynamics
+        if not model.exact and model.observed is not None:  # worlds we did not write: novelty-guarded
+            dynamics = guard_novelty(env, model.dynamics, model.observed.dataset)
         hand_written = hand_written_checks(spec)
         validity = validity_for(env, None if model.observed is None else model.observed.dataset, hand_written)
         key = graph_key(
             world=world_name(spec),  # with options, the digest of the options: another spec, another key
             n_actions=n_actions,
-            model_digest=checked_digest(model.digest, model.exact, hand_written),
+            model_digest=guarded_digest(checked_digest(model.digest, model.exact, hand_written), dynamics),
             start=start,
             max_nodes=bounds.max_nodes,
             max_depth=bounds.max_depth,
@@ -419,7 +430,7 @@ class ScenarioRegistry:
         def imagine() -> object:
             return build_graph(
                 start,
-                model.dynamics,
+                dynamics,
                 n_actions,
                 BuildConfig(
                     max_nodes=bounds.max_nodes,
@@ -443,7 +454,7 @@ class ScenarioRegistry:
             baselines=baselines,
             named=env.predicates(),
             stripping=stripping_of(env),
-            dynamics=model.dynamics,
+            dynamics=dynamics,
             observed=model.observed,
             validity=validity,
             expansion=BuildConfig(
