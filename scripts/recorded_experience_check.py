@@ -69,7 +69,14 @@ def main() -> int:
     from forethought.envs.world_spec import GymWorldSpec, OutcomeBaseline
     from forethought.graph.build import BuildConfig
     from forethought.graph.dynamics import ObservedTransitions
-    from forethought.pipeline import EXTERNAL_RECIPE, exact_verdicts, imagine, make_oracle, train
+    from forethought.pipeline import (
+        EXTERNAL_RECIPE,
+        exact_verdicts,
+        guard_novelty,
+        imagine,
+        make_oracle,
+        train,
+    )
 
     figures: dict[str, Any] = {"world": WORLD, "steps": args.steps}
     with tempfile.TemporaryDirectory() as tmp:
@@ -134,8 +141,9 @@ def main() -> int:
             config = EXTERNAL_RECIPE.train_config(0, args.train_seconds)
             dynamics, _ = train(world, dataset, config)
             observed = ObservedTransitions(dataset)
-            graph = imagine(world, dynamics, observed, BuildConfig(max_nodes=args.max_nodes))
-            oracle = make_oracle(world, graph, dynamics, observed, baselines)
+            imagining = guard_novelty(world, dynamics, dataset)  # as the service imagines it
+            graph = imagine(world, imagining, observed, BuildConfig(max_nodes=args.max_nodes))
+            oracle = make_oracle(world, graph, imagining, observed, baselines)
             figures["local_s"] = time.perf_counter() - t0
             figures["distinct_state_actions"] = len(dataset)
             figures["episodes"] = receipt["episodes"]

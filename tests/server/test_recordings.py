@@ -172,15 +172,16 @@ def _local_oracle(recording: Path, max_nodes: int) -> Any:
     from forethought.envs.recorded_world import load_recording, thresholds_of
     from forethought.graph.build import BuildConfig
     from forethought.graph.dynamics import ObservedTransitions
-    from forethought.pipeline import EXTERNAL_RECIPE, imagine, make_oracle, train
+    from forethought.pipeline import EXTERNAL_RECIPE, guard_novelty, imagine, make_oracle, train
 
     baselines = [Baseline("unsafe", Outcome(True, None, 0.0))]
     experience = open_recording(load_recording(recording), WORLD, thresholds_of(baselines))
     world, dataset = experience.world, experience.dataset
     dynamics, _ = train(world, dataset, EXTERNAL_RECIPE.train_config(0, TRAIN_SECONDS))
     observed = ObservedTransitions(dataset)
-    graph = imagine(world, dynamics, observed, BuildConfig(max_nodes=max_nodes))
-    return world, make_oracle(world, graph, dynamics, observed, baselines)
+    imagining = guard_novelty(world, dynamics, dataset)  # as the service imagines a recorded world
+    graph = imagine(world, imagining, observed, BuildConfig(max_nodes=max_nodes))
+    return world, make_oracle(world, graph, imagining, observed, baselines)
 
 
 def test_a_recording_served_gives_the_verdicts_learned_locally(service: LiveService, recording: Path) -> None:

@@ -178,7 +178,15 @@ def _cmd_graph(args: argparse.Namespace) -> int:
     from forethought.graph.build import BuildConfig
     from forethought.graph.dynamics import ObservedTransitions
     from forethought.model.artifact import load_artifact
-    from forethought.pipeline import adopt_dataset, default_home, exact_graph, imagine, open_world, world_dir
+    from forethought.pipeline import (
+        adopt_dataset,
+        default_home,
+        exact_graph,
+        guard_novelty,
+        imagine,
+        open_world,
+        world_dir,
+    )
 
     folder = world_dir(args.home or default_home(), args.world)
     env = _recorded(args).world if args.recording is not None else open_world(args.world)
@@ -197,7 +205,8 @@ def _cmd_graph(args: argparse.Namespace) -> int:
                 bar.set_postfix(depth=depth, expanded=expanded)
                 bar.refresh()
 
-            graph = imagine(env, dynamics, observed, BuildConfig(max_nodes=args.max_nodes), progress=report)
+            imagining = guard_novelty(env, dynamics, dataset)  # as prepare_world imagines
+            graph = imagine(env, imagining, observed, BuildConfig(max_nodes=args.max_nodes), progress=report)
         path = graph.save(folder / "graph-learned.npz")
     print(json.dumps(graph.summary(), indent=2))
     print(f"saved to {path}")
