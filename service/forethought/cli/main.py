@@ -400,6 +400,10 @@ def _cmd_open_worlds(args: argparse.Namespace) -> int:
         log=lambda m: print(m, file=sys.stderr, flush=True),
     )  # fmt: skip
     print(json.dumps(report, indent=2, default=float) if args.json else report["table"])
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "results.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
+        (args.out / "results.md").write_text(report["table"] + "\n")
     rows = report["worlds"].values()
     false_safe = sum(r[mode]["agreement"]["false_safe"] for r in rows for mode in ("replay", "start_only"))
     return 0 if false_safe == 0 else 1
@@ -463,6 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--episodes", type=int, default=1_000, help="random-agent episodes, shielded and not")
     e.add_argument("--home", type=Path, default=None, help="where data and models go (default: a temp dir)")
     e.add_argument("--no-service", dest="service", action="store_false", help="skip the shielded episodes")
+    e.add_argument("--out", type=Path, default=None, help="also write results.json and results.md here")
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(run=_cmd_open_worlds)
     e = experiments.add_parser("car-racing", help="random policies and a pixel A2C with the lookahead shield")

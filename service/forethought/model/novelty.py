@@ -28,6 +28,17 @@ from numpy.typing import NDArray
 
 from forethought.data.dataset import TransitionDataset
 
+CROSS = False
+"""Neighbourhoods are whole squares, (2r + 1) x (2r + 1), not crosses (the cells in line with the
+centre): a cross would ignore diagonal neighbours, which a world we did not write may act on. On
+start-only LavaGapS6 both flag the same pairs (every unobserved one), so the stricter one stays."""
+
+
+def _offsets(radius: int, cross: bool) -> list[tuple[int, int]]:
+    span = range(-radius, radius + 1)
+    return [(dr, dc) for dr in span for dc in span if not cross or dr == 0 or dc == 0]
+
+
 _ACTION_BITS = 8  # packed keys hold actions below 256 (larger action spaces use bytes keys)
 
 MAX_RADIUS = 3
@@ -62,6 +73,7 @@ class LocalNovelty:
     pad: int
     bits: int
     seen: Any = field(repr=False)
+    cross: bool = CROSS
 
     @classmethod
     def mine(cls, dataset: TransitionDataset, n_values: int, n_actions: int) -> LocalNovelty:
@@ -69,7 +81,7 @@ class LocalNovelty:
         radius = change_radius(dataset) if len(dataset) else 1
         pad = n_values
         bits = max(1, int(pad).bit_length())
-        window = (2 * radius + 1) ** 2
+        window = len(_offsets(radius, CROSS))
         packed = bits * window + _ACTION_BITS <= 63 and n_actions <= 1 << _ACTION_BITS
         novelty = cls(radius, pad, bits if packed else 0, None)
         keys = novelty._keys(
@@ -80,11 +92,16 @@ class LocalNovelty:
 
     def _keys(self, boards: NDArray[np.uint8], actions: NDArray[np.int64]) -> NDArray[Any]:
         """(N, H, W) boards and their actions -> (N, H*W) keys, one per cell's neighbourhood."""
-        n = len(boards)
+        n, height, width = boards.shape
         r = self.radius
         padded = np.pad(boards.astype(np.int64), ((0, 0), (r, r), (r, r)), constant_values=self.pad)
-        windows = np.lib.stride_tricks.sliding_window_view(padded, (2 * r + 1, 2 * r + 1), axis=(1, 2))
-        windows = windows.reshape(n, boards.shape[1] * boards.shape[2], -1)  # (N, cells, k*k)
+        windows = np.stack(
+            [
+                padded[:, r + dr : r + dr + height, r + dc : r + dc + width]
+                for dr, dc in _offsets(r, self.cross)
+            ],
+            axis=3,
+        ).reshape(n, height * width, -1)  # (N, cells, neighbourhood)
         if self.bits:
             keys = np.zeros(windows.shape[:2], dtype=np.int64)
             for i in range(windows.shape[2]):
