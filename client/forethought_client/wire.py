@@ -497,6 +497,24 @@ class DefaultModel(WireModel):
         SpecBool,
         Field(description="Check predictions with the world's own laws, not only the learned invariants."),
     ] = True
+    explore_steps: Annotated[
+        int | None,
+        Field(ge=1, le=100_000_000, description="Exploration steps when the model is trained at start-up "
+              "(default: the world's recipe)."),
+    ] = None  # fmt: skip
+    restart_probability: Annotated[
+        float | None,
+        Field(ge=0.0, le=1.0, description="Chance an explorer's episode restarts from a visited state "
+              "(replayed for worlds we did not write); 0: from the start only (default: the recipe's)."),
+    ] = None  # fmt: skip
+    train_seconds: Annotated[
+        float | None,
+        Field(
+            gt=0.0,
+            le=86_400.0,
+            description="Training time cap when trained at start-up (default: the recipe's).",
+        ),
+    ] = None
 
 
 class ArtifactModel(WireModel):

@@ -263,6 +263,48 @@ def prepare_world(
     Predictions are checked by the invariants learned from the dataset and, if
     ``hand_written_checks``, by the world's own checks (:func:`validity_for`).
     """
+    learned = learn_world(
+        env_id, home, explore_steps=explore_steps, train_config=train_config, seed=seed, log=log,
+        reuse=reuse, restart_probability=restart_probability, n_explorers=n_explorers,
+    )  # fmt: skip
+    env, dataset, dynamics, timings = learned.env, learned.dataset, learned.dynamics, learned.timings
+    t0 = time.perf_counter()
+    observed = ObservedTransitions(dataset)
+    validity = validity_for(env, observed.dataset, hand_written_checks)
+    imagining = guard_novelty(env, dynamics, dataset)
+    graph = imagine(env, imagining, observed, build_config, validity=validity)
+    timings["graph_s"] = time.perf_counter() - t0
+    log(f"{env_id}: imagined graph {graph.summary()}")
+    oracle = make_oracle(env, graph, imagining, observed, validity=validity)
+    return PreparedWorld(env, dataset, learned.coverage, dynamics, learned.model_info, graph, oracle, timings)
+
+
+@dataclass
+class LearnedWorld:
+    """A world explored and its model trained (what :func:`prepare_world` imagines from)."""
+
+    env: GridWorldEnv
+    dataset: TransitionDataset
+    coverage: Coverage | None
+    dynamics: LearnedDynamics
+    model_info: dict[str, Any]
+    timings: dict[str, float]
+
+
+def learn_world(
+    env_id: str,
+    home: Path | None = None,
+    *,
+    explore_steps: int | None = None,
+    train_config: TrainConfig | None = None,
+    seed: int = 0,
+    log: Log = lambda _: None,
+    reuse: bool = True,
+    restart_probability: float | None = None,
+    n_explorers: int = 16,
+) -> LearnedWorld:
+    """Explore and train one world into ``home`` (reusing what it holds), without imagining: what
+    the service runs to train a missing model (its scenarios bring their own baselines)."""
     home = home or default_home()
     recipe = recipe_for(env_id)
     folder = world_dir(home, env_id)
@@ -319,15 +361,7 @@ def prepare_world(
             f"held-out exact {metrics['holdout_exact_accuracy']}"
         )
     timings["train_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    observed = ObservedTransitions(dataset)
-    validity = validity_for(env, observed.dataset, hand_written_checks)
-    imagining = guard_novelty(env, dynamics, dataset)
-    graph = imagine(env, imagining, observed, build_config, validity=validity)
-    timings["graph_s"] = time.perf_counter() - t0
-    log(f"{env_id}: imagined graph {graph.summary()}")
-    oracle = make_oracle(env, graph, imagining, observed, validity=validity)
-    return PreparedWorld(env, dataset, coverage, dynamics, model_info, graph, oracle, timings)
+    return LearnedWorld(env, dataset, coverage, dynamics, model_info, timings)
 
 
 def guard_novelty(env: GridWorldEnv, dynamics: Any, dataset: TransitionDataset) -> Any:

@@ -298,3 +298,45 @@ def test_a_board_outside_the_graph_is_expanded_in_the_worker(served: Served) -> 
     assert answer.source in ("expanded", "unknown")
     assert len(answer.actions) == 7
     assert "Traceback" not in served.service.log.read_text(errors="replace")
+
+
+def test_a_scenario_file_sets_how_a_missing_model_is_explored_and_trained(tmp_path: Path) -> None:
+    home = tmp_path / "home"
+    scenarios = tmp_path / "lake.json"
+    lake = {
+        "name": "lake",
+        "world": "FrozenLake-v1",
+        "world_options": {
+            "kwargs": {"map_name": "8x8", "is_slippery": False},
+            "observation": "forethought.envs.external:frozen_lake_8x8",
+        },
+        # start-only exploration on a small budget: fewer pairs than the lake's 212
+        "model": {"kind": "default", "explore_steps": 800, "restart_probability": 0.0, "train_seconds": 5},
+        "baselines": [
+            {"kind": "unsafe", "states": {"kind": "outcome", "terminated": True, "reward_high": 0.0}}
+        ],
+    }
+    scenarios.write_text(json.dumps({"scenario": [lake]}))
+    service = start_service(
+        tmp_path,
+        args=["--home", str(home), "--no-defaults", "--scenarios", str(scenarios)],
+        env={"FORETHOUGHT_TRAIN_MISSING_MODELS": "true"},
+    )
+    try:
+        wait_ready(service, 180.0)
+        [folder] = [p for p in home.iterdir() if p.name.startswith("FrozenLake-v1@")]
+        from forethought.data.dataset import TransitionDataset
+
+        data = TransitionDataset.load(folder / "transitions.npz")
+        assert 0 < len(data) < 212  # the scenario's settings, not the recipe's 50,000 steps with restarts
+        with Client(service.url) as client:
+            assert client.describe("lake").action_names == ["0", "1", "2", "3"]
+    finally:
+        service.stop()
+    bad = dict(lake, model={"kind": "default", "restart_probability": 1.5})
+    scenarios.write_text(json.dumps({"scenario": [bad]}))
+    from forethought.errors import ConfigurationError
+    from forethought.server.scenarios import load_scenario_file
+
+    with pytest.raises(ConfigurationError, match="restart_probability"):
+        load_scenario_file(scenarios)

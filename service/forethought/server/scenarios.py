@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import tomllib
 from collections.abc import Iterable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -159,7 +160,32 @@ def world_spec_for(spec: ScenarioSpec) -> GymWorldSpec | None:
         return GymWorldSpec(env_id=spec.world)
     if "env_id" in options:
         raise InvalidInputError("world_options.env_id", "no env_id (`world` names it)", options["env_id"])
-    return GymWorldSpec.from_dict({"env_id": spec.world, **options}, "world_options")
+    gym_spec = GymWorldSpec.from_dict({"env_id": spec.world, **options}, "world_options")
+    # The rewards the scenario's outcome baselines distinguish are reward classes of the world:
+    # without them, "the episode ended with a reward at most 0" could not tell the goal from lava.
+    missing = set(outcome_thresholds(spec.baselines)) - set(gym_spec.all_thresholds())
+    if missing:
+        gym_spec = replace(gym_spec, reward_thresholds=tuple(sorted({*gym_spec.reward_thresholds, *missing})))
+    return gym_spec
+
+
+def outcome_thresholds(baselines: Sequence[Any]) -> tuple[float, ...]:
+    """Every reward value the (wire) baselines' outcome predicates name, however nested."""
+    found: set[float] = set()
+
+    def walk(states: Any) -> None:
+        for bound in ("reward_low", "reward_high"):
+            value = getattr(states, bound, None)
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                found.add(float(value))
+        for part in getattr(states, "parts", None) or ():
+            walk(part)
+        if getattr(states, "part", None) is not None:
+            walk(states.part)
+
+    for baseline in baselines:
+        walk(baseline.states)
+    return tuple(sorted(found))
 
 
 def world_name(spec: ScenarioSpec) -> str:

@@ -24,6 +24,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+from typing import Any
 
 from forethought.data.dataset import TransitionDataset
 from forethought.envs.base import GridWorldEnv
@@ -391,9 +392,19 @@ class WorldModels:
                 f"{self.home / world_folder(world)}, and train_missing_models is off"
             )
         report(f"{world}: no shipped model; training one into {self.home} (this takes a minute or two)")
-        from forethought.pipeline import prepare_world
+        from forethought.pipeline import learn_world
 
-        prepare_world(world, self.home, log=report)
+        settings: dict[str, Any] = {}
+        if isinstance(source, DefaultModel):  # the scenario's exploration and training settings
+            from forethought.pipeline import recipe_for
+
+            settings = {
+                "explore_steps": source.explore_steps,
+                "restart_probability": source.restart_probability,
+            }
+            if source.train_seconds is not None:
+                settings["train_config"] = recipe_for(world).train_config(0, source.train_seconds)
+        learn_world(world, self.home, log=report, **settings)
         found = _shipped(self.home / world_folder(world))
         if found is None:
             raise ConfigurationError(f"{world}: training finished but left no model in {self.home}")
