@@ -81,10 +81,12 @@ def world_dir(home: Path, env_id: str) -> Path:
     return home / env_id.replace("/", "__")
 
 
-EXTERNAL_RECIPE = WorldRecipe(50_000, 120.0, min_confidence=0.999)
+EXTERNAL_RECIPE = WorldRecipe(200_000, 120.0, min_confidence=0.999)
 """The one recipe of every world we did not write (nothing tuned per world). Their datasets are
 small (hundreds to thousands of distinct pairs): the model is trained until it is sure of every
-pair it saw, so that it also imagines the pairs nobody tried with a confidence the graph keeps."""
+pair it saw, so that it also imagines the pairs nobody tried with a confidence the graph keeps.
+200,000 steps: MiniGrid DoorKey-5x5's 1,820 pairs are 98.4% observed after 50,000 random steps
+with restarts, 99.95% after 100,000 and all after 200,000 (about 95 s here)."""
 
 
 def recipe_for(env_id: str) -> WorldRecipe:

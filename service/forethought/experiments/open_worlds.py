@@ -51,6 +51,11 @@ _MINIGRID = {
     "observation": "image",
 }
 
+GOAL_REWARD_LOW = 1e-6
+"""MiniGrid's goal pays 1 - 0.9 t/T: positive, and down to 0.0999... in float arithmetic on the
+last step (not 0.1: a threshold there split the goal's rewards into two classes, which the
+explorers' data then refused as two outcomes of one state and action). Lava and time-outs pay 0."""
+
 OPEN_WORLDS: dict[str, GymWorldSpec] = {
     "frozen-lake-8x8": GymWorldSpec(
         "FrozenLake-v1",
@@ -80,12 +85,12 @@ OPEN_WORLDS: dict[str, GymWorldSpec] = {
     "door-key-5x5": GymWorldSpec(
         "MiniGrid-DoorKey-5x5-v0",
         baseline=OutcomeBaseline(
-            "safe", terminated=True, reward_low=0.1, description="the goal stays reachable"
+            "safe", terminated=True, reward_low=GOAL_REWARD_LOW, description="the goal stays reachable"
         ),
         **_MINIGRID,  # type: ignore[arg-type]
     ),
 }
-"""The acceptance worlds, by scenario name. The MiniGrid goal pays 1 - 0.9 t/T, at least 0.1."""
+"""The acceptance worlds, by scenario name."""
 
 START_ONLY_BUDGET = 2_000
 """The start-only budget halves from here until at least 5% of the pairs stay unobserved."""
