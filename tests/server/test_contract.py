@@ -85,7 +85,7 @@ def test_every_operation_conforms(server: LiveService, tmp_path: Path) -> None:
         assert summary["failures"] == [] and summary["errors"] == []
         assert summary["complete"] is True
     operations = main["operations"]
-    assert isinstance(operations, dict) and operations["tested"] == operations["total"] - 1 == 12
+    assert isinstance(operations, dict) and operations["tested"] == operations["total"] - 1 == 13
     cases = main["test_cases"]
     assert isinstance(cases, dict) and cases["generated"] > 300
     print(f"schemathesis: {cases['generated']} cases over {operations['tested']} operations, 0 failures")

@@ -21,11 +21,11 @@ def test_ready_only_once_every_configured_scenario_is_built(
     opened: list[str] = []
     real_open = registry_module._open
 
-    def slow_after_the_first(spec: Any) -> Any:
+    def slow_after_the_first(spec: Any, *roots: Any) -> Any:
         opened.append(spec.name)
         if len(opened) > 1:  # registration lags: the first scenario's job has finished by now
             time.sleep(0.3)
-        return real_open(spec)
+        return real_open(spec, *roots)
 
     registry = ScenarioRegistry(make_settings(), ServiceMetrics())
     monkeypatch.setattr(registry_module, "_open", slow_after_the_first)

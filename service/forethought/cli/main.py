@@ -233,7 +233,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
     verdict = oracle.safe_actions(np.asarray(obs), witness=True)
     print(render_board(obs, env.cell_chars))
     print(f"(verdicts from: {verdict.source})")
-    width = max(len(name) for name in names)
+    width = max(6, max(len(name) for name in names) + 1)  # our worlds' names in 6 columns
     for a in verdict.actions:
         mark = "SAFE  " if a.safe else "UNSAFE"
         witness = a.witness or []

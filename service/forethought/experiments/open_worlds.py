@@ -305,7 +305,7 @@ def format_table(rows: dict[str, dict[str, Any]]) -> str:
     head = (
         "| world | pairs | replay: agree / FS / model-only | s "
         "| start-only: steps, observed / FS / model-only "
-        "| shielded: unsafe (outcomes + exact-unsafe acts) | unshielded: unsafe outcomes |"
+        "| shielded: unsafe outcomes + exact-unsafe actions | unshielded: the same |"
     )
     lines = [head, "|" + "---|" * 7]
     for scenario, row in rows.items():
@@ -319,8 +319,9 @@ def format_table(rows: dict[str, dict[str, Any]]) -> str:
             f"{s['steps']:,}, {s['observed_fraction']:.1%} / {s['agreement']['false_safe']} / "
             f"{s['model_only']['agreement']:.2%}"
         )
+        loose = row["unshielded"]
         lines.append(
             f"| {scenario} | {row['pairs']:,} | {replay} | {r['seconds']:.0f} | {start} "
-            f"| {shield_text} | {row['unshielded']['unsafe_outcomes']} |"
+            f"| {shield_text} | {loose['unsafe_outcomes']} + {loose['exact_unsafe_actions']} |"
         )
     return "\n".join(lines)
