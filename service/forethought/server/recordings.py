@@ -31,13 +31,10 @@ from forethought.data.recorded import RecordedExperience, open_recording
 from forethought.envs.recorded_world import RecordedWorld, load_recording
 from forethought.errors import ArtifactError, ArtifactIntegrityError, ConfigurationError, InvalidInputError
 from forethought.graph.dynamics import ObservedTransitions
+from forethought.server.scenarios import outcome_thresholds
 from forethought.server.world_models import WorldModel, _find, load_model_folder, world_folder
 from forethought_client.wire import (
     RECORDINGS_DIR,
-    AllOfSpec,
-    AnyOfSpec,
-    NotSpec,
-    OutcomeSpec,
     RecordingModel,
     RecordingReceipt,
     ScenarioSpec,
@@ -137,24 +134,6 @@ def recording_file(spec: ScenarioSpec, roots: Sequence[Path], admin: bool) -> Pa
     return path
 
 
-def _thresholds(spec: ScenarioSpec) -> tuple[float, ...]:
-    """The reward values the scenario's baselines distinguish (their Outcome ranges' ends)."""
-    found: set[float] = set()
-
-    def walk(states: Any) -> None:
-        if isinstance(states, OutcomeSpec):
-            found.update(v for v in (states.reward_low, states.reward_high) if v is not None)
-        elif isinstance(states, AnyOfSpec | AllOfSpec):
-            for part in states.parts:
-                walk(part)
-        elif isinstance(states, NotSpec):
-            walk(states.part)
-
-    for baseline in spec.baselines:
-        walk(baseline.states)
-    return tuple(sorted(found))
-
-
 _cache: OrderedDict[tuple[Any, ...], RecordedExperience] = OrderedDict()
 _cache_lock = threading.Lock()
 _train_lock = threading.Lock()
@@ -172,7 +151,14 @@ def recorded_experience(spec: ScenarioSpec, roots: Sequence[Path], admin: bool =
         raise InvalidInputError("model.kind", "recording", model.kind)
     path = recording_file(spec, roots, admin)
     status = path.stat()
-    key = (str(path), status.st_mtime_ns, status.st_size, spec.world, _thresholds(spec), model.n_actions)
+    key = (
+        str(path),
+        status.st_mtime_ns,
+        status.st_size,
+        spec.world,
+        outcome_thresholds(spec.baselines),
+        model.n_actions,
+    )
     with _cache_lock:
         if key in _cache:
             _cache.move_to_end(key)
@@ -183,7 +169,9 @@ def recorded_experience(spec: ScenarioSpec, roots: Sequence[Path], admin: bool =
         raise _as_client_error(exc, f"model.path {model.path!r}") from exc
     if model.digest is not None and model.digest != recording.digest:
         raise InvalidInputError("model.digest", f"the recording's digest ({recording.digest})", model.digest)
-    experience = open_recording(recording, spec.world, _thresholds(spec), n_actions=model.n_actions)
+    experience = open_recording(
+        recording, spec.world, outcome_thresholds(spec.baselines), n_actions=model.n_actions
+    )
     with _cache_lock:
         _cache[key] = experience
         while len(_cache) > _EXPERIENCES:
