@@ -34,7 +34,7 @@ from forethought.model.artifact import load_artifact, save_artifact
 from forethought.model.dynamics import LearnedDynamics
 from forethought.model.invariants import validity_for
 from forethought.model.network import ModelSpec
-from forethought.model.novelty import LocalNovelty, NoveltyGuardedDynamics
+from forethought.model.novelty import NoveltyGuardedDynamics
 from forethought.model.training import TrainConfig, train_world_model
 from forethought.oracle import Oracle
 from forethought.verdicts.verdicts import VerdictTable, WorldStripping, compute_verdicts
@@ -369,12 +369,13 @@ def learn_world(
 def guard_novelty(env: GridWorldEnv, dynamics: Any, dataset: TransitionDataset) -> Any:
     """The dynamics a world imagines with: for a world we did not write (no hand-written rules;
     a model learned from few transitions), the model guarded by the local novelty of its inputs
-    (:mod:`forethought.model.novelty`); for ours, the model itself."""
+    against the transitions of ``dataset`` it reproduces (:mod:`forethought.model.novelty`); for
+    ours, the model itself."""
     if not isinstance(env, GymWorld | RecordedWorld) or dynamics is None:
         return dynamics
     description = env.description
-    return NoveltyGuardedDynamics(
-        dynamics, LocalNovelty.mine(dataset, description.n_cell_values, description.n_actions)
+    return NoveltyGuardedDynamics.learned_from(
+        dynamics, dataset, description.n_cell_values, description.n_actions
     )
 
 

@@ -10,7 +10,7 @@ from forethought.data.dataset import TransitionDataset
 from forethought.envs.world_spec import register_spec
 from forethought.experiments.open_worlds import OPEN_WORLDS
 from forethought.graph.dynamics import Transitions
-from forethought.model.novelty import LocalNovelty, NoveltyGuardedDynamics, change_radius
+from forethought.model.novelty import LocalNovelty, NoveltyGuardedDynamics, change_radius, reproduced
 from forethought.pipeline import collect
 
 
@@ -72,3 +72,20 @@ def test_the_guard_zeroes_the_confidence_of_novel_pairs_only() -> None:
     assert guard.spec == "the guarded model's"
     again = pickle.loads(pickle.dumps(guard))  # the service's expansion worker gets it pickled
     assert again.predict(odd, data.actions[:2]).confidence.tolist() == [1.0, 0.0]
+
+
+def test_only_what_the_model_reproduces_counts_as_seen() -> None:
+    # _Sure predicts "nothing changes": right on bumps into walls, wrong on every move and turn
+    data = _lava_data(0.0, 300).distinct()
+    right = reproduced(_Sure(), data)
+    moved = (data.obs != data.next_obs).reshape(len(data), -1).any(axis=1)
+    assert right.tolist() == (~moved & ~data.terminated).tolist()
+    assert right.any() and not right.all()
+    guard = NoveltyGuardedDynamics.learned_from(_Sure(), data, int(data.obs.max()) + 1, 7)
+    assert guard.novelty.radius == change_radius(data)  # the radius still comes from every row
+    novel = guard.novelty.novel(data.obs, data.actions)
+    assert not novel[right].any()  # a reproduced pair is never novel
+    # the agent is the only thing that moves: a pair the model got wrong and whose neighbourhoods
+    # no reproduced pair shares loses its confidence, where the whole data would have kept it
+    assert novel[~right].any()
+    assert not LocalNovelty.mine(data, int(data.obs.max()) + 1, 7).novel(data.obs, data.actions).any()

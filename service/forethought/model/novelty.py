@@ -9,9 +9,15 @@ taken (cells outside the board read as a padding value). A prediction for a pair
 neighbourhood the data never showed is *novel* and its confidence is set to 0: the graph keeps it
 as an uncertain edge, which can make an action unsafe, never safe.
 
+The neighbourhoods that count as seen are those of the transitions the guarded model *reproduces*
+(next board, reward and termination all predicted as observed), not of every observed one: a
+transition the model was not trained on (its holdout) or never fitted teaches it nothing, and
+counting it once let a start-only LavaGapS6 model walk, 0.999 sure, off the gap onto lava in a
+model-only graph (a held-out transition, predicted wrong; its neighbourhood was unique).
+
 The radius is mined too: how far apart two cells changed by one observed step lie (Chebyshev
 distance, at least 1): MiniGrid's forward step changes two adjacent cells (r = 1), a Sokoban push
-three in a row (r = 2). One-sided, like every other check: observed pairs are not novel (their
+three in a row (r = 2). One-sided, like every other check: a reproduced pair is not novel (its
 neighbourhoods were all seen), and a novel pair only loses confidence.
 
 Keys are exact (no hashing): a neighbourhood's values and the action packed into one int64 when
@@ -76,9 +82,18 @@ class LocalNovelty:
     cross: bool = CROSS
 
     @classmethod
-    def mine(cls, dataset: TransitionDataset, n_values: int, n_actions: int) -> LocalNovelty:
-        """The neighbourhoods of every (board, action) of ``dataset`` ((N, H, W) boards)."""
+    def mine(
+        cls,
+        dataset: TransitionDataset,
+        n_values: int,
+        n_actions: int,
+        support: NDArray[np.bool_] | None = None,
+    ) -> LocalNovelty:
+        """The neighbourhoods of the (board, action) pairs of ``dataset`` ((N, H, W) boards) where
+        ``support`` (N,) holds (default: all); the radius comes from every row."""
         radius = change_radius(dataset) if len(dataset) else 1
+        if support is not None:
+            dataset = dataset.take(np.flatnonzero(support))
         pad = n_values
         bits = max(1, int(pad).bit_length())
         window = len(_offsets(radius, CROSS))
@@ -127,6 +142,19 @@ class LocalNovelty:
         return np.array([any(key not in self.seen for key in row) for row in keys], dtype=bool)
 
 
+def reproduced(dynamics: Any, dataset: TransitionDataset) -> NDArray[np.bool_]:
+    """(N,) bool: the transitions of ``dataset`` that ``dynamics`` predicts exactly (next board,
+    reward within 1e-6, termination)."""
+    if len(dataset) == 0:
+        return np.zeros(0, dtype=bool)
+    prediction = dynamics.predict(dataset.obs, dataset.actions)
+    n = len(dataset)
+    same_board = (np.asarray(prediction.next_obs) == dataset.next_obs).reshape(n, -1).all(axis=1)
+    same_reward = np.abs(np.asarray(prediction.reward, dtype=np.float64) - dataset.rewards) <= 1e-6
+    same_end = np.asarray(prediction.terminated, dtype=bool) == dataset.terminated
+    return np.asarray(same_board & same_reward & same_end)
+
+
 class NoveltyGuardedDynamics:
     """A model whose predictions on novel pairs (see :class:`LocalNovelty`) have confidence 0.
 
@@ -137,6 +165,15 @@ class NoveltyGuardedDynamics:
     def __init__(self, dynamics: Any, novelty: LocalNovelty) -> None:
         self.dynamics = dynamics
         self.novelty = novelty
+
+    @classmethod
+    def learned_from(
+        cls, dynamics: Any, dataset: TransitionDataset, n_values: int, n_actions: int
+    ) -> NoveltyGuardedDynamics:
+        """``dynamics`` guarded by the neighbourhoods of the transitions of ``dataset`` it reproduces."""
+        distinct = dataset.distinct()
+        support = reproduced(dynamics, distinct)
+        return cls(dynamics, LocalNovelty.mine(distinct, n_values, n_actions, support))
 
     def __getattr__(self, name: str) -> Any:  # spec, net, device...: the guarded model's
         if name in ("dynamics", "novelty"):

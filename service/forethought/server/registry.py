@@ -85,7 +85,7 @@ def hand_written_checks(spec: ScenarioSpec) -> bool:
 def guarded_digest(model_digest: str, dynamics: object) -> str:
     """A graph key's model digest: a novelty-guarded model imagines another graph than the bare one."""
     if isinstance(dynamics, NoveltyGuardedDynamics):
-        return hashlib.sha256(f"{model_digest}:novelty-guard/1".encode()).hexdigest()
+        return hashlib.sha256(f"{model_digest}:novelty-guard/2".encode()).hexdigest()
     return model_digest
 
 
