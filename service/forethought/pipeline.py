@@ -51,15 +51,19 @@ class WorldRecipe:
     restart_probability: float = 0.9
     noops: bool = False
     min_confidence: float | None = None
+    refit_seconds: float = 0.0
 
     def train_config(self, seed: int = 0, seconds: float | None = None) -> TrainConfig:
-        """The training settings of this recipe (one torch thread: on a small shared CPU, two
-        threads per process run 5-10x slower)."""
+        """The training settings of this recipe, ``seconds`` (default: the recipe's) of training
+        (one torch thread: on a small shared CPU, two threads per process run 5-10x slower)."""
+        max_seconds = self.train_seconds if seconds is None else seconds
         return TrainConfig(
-            max_seconds=self.train_seconds if seconds is None else seconds,
+            max_seconds=max_seconds,
             seed=seed,
             num_threads=1,
             min_confidence=self.min_confidence,
+            # a shorter training (a test's) gets a refit shorter in proportion
+            refit_seconds=self.refit_seconds * max_seconds / self.train_seconds,
         )
 
 
@@ -81,10 +85,11 @@ def world_dir(home: Path, env_id: str) -> Path:
     return home / env_id.replace("/", "__")
 
 
-EXTERNAL_RECIPE = WorldRecipe(200_000, 120.0, min_confidence=0.999)
+EXTERNAL_RECIPE = WorldRecipe(200_000, 120.0, min_confidence=0.999, refit_seconds=60.0)
 """The one recipe of every world we did not write (nothing tuned per world). Their datasets are
 small (hundreds to thousands of distinct pairs): the model is trained until it is sure of every
-pair it saw, so that it also imagines the pairs nobody tried with a confidence the graph keeps.
+pair it saw, so that it also imagines the pairs nobody tried with a confidence the graph keeps,
+and then refitted on every pair, the held-out ones too (up to 60 s more).
 200,000 steps: MiniGrid DoorKey-5x5's 1,820 pairs are 98.4% observed after 50,000 random steps
 with restarts, 99.95% after 100,000 and all after 200,000 (about 95 s here)."""
 

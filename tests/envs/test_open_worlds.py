@@ -11,10 +11,30 @@ import numpy as np
 import pytest
 
 from forethought.cli.main import main
+from forethought.envs import make_world
 from forethought.envs.world_spec import register_spec
-from forethought.experiments.open_worlds import OPEN_WORLDS, judge, run_episodes
+from forethought.experiments.open_worlds import (
+    OPEN_WORLDS,
+    UNOBSERVED_AT_LEAST,
+    judge,
+    largest_within,
+    run_episodes,
+    start_only_budget,
+)
+from forethought.pipeline import exact_verdicts
 
 TRAIN_SECONDS = 45.0
+
+
+def test_the_start_only_budget_is_the_largest_that_leaves_5_percent_unobserved() -> None:
+    name = register_spec(OPEN_WORLDS["lava-gap-s5"])
+    tried = start_only_budget(name, exact_verdicts(make_world(name)), bisections=2)
+    steps, observed = largest_within(tried), dict(tried)
+    assert observed[steps] <= 1.0 - UNOBSERVED_AT_LEAST
+    above = [s for s, o in tried if o > 1.0 - UNOBSERVED_AT_LEAST]
+    assert above and min(above) > steps  # the line was crossed just above the budget
+    assert min(above) - steps <= min(above) // 4 + 1  # two bisections: within a quarter
+    assert len(tried) == len(set(observed))  # no budget explored twice
 
 
 @pytest.mark.parametrize(("scenario", "replay_steps", "start_steps"), [

@@ -57,6 +57,28 @@ def test_termination_that_depends_on_the_whole_board(coin_data: TransitionDatase
     assert exact_rows(result, coin_data.distinct()).all()
 
 
+@pytest.mark.slow
+def test_a_refit_learns_the_held_out_transitions_too(push_data: TransitionDataset) -> None:
+    spec = ModelSpec((6, 6), n_cell_values=5, n_actions=4, reward_values=(-1.0, 10.0), conv_channels=32)
+    reports: list[EpochReport] = []
+    result = train_world_model(
+        push_data, spec, TrainConfig(max_seconds=120, refit_seconds=60), reports.append
+    )
+    distinct = push_data.distinct()
+    metrics = result.metrics
+    assert metrics.n_holdout > 0 and metrics.holdout_exact_accuracy is not None
+    assert metrics.refit_exact_fraction == 1.0  # held-out ones included
+    assert exact_rows(result, distinct).all()
+    assert [r.epoch for r in reports] == list(range(1, metrics.epochs + 1))  # numbered on
+    assert reports[-1].n_train == len(distinct) and reports[0].n_train == metrics.n_train
+    assert (
+        train_world_model(
+            push_data, spec, TrainConfig(max_epochs=1, min_epoch_size=256)
+        ).metrics.refit_exact_fraction
+        is None
+    )
+
+
 def test_same_seed_same_model(push_data: TransitionDataset) -> None:
     spec = ModelSpec((6, 6), n_cell_values=5, n_actions=4, reward_values=(-1.0, 10.0), conv_channels=8)
     config = TrainConfig(max_epochs=2, min_epoch_size=256, seed=3)
@@ -105,6 +127,7 @@ def test_dataset_that_does_not_fit_the_spec(push_data: TransitionDataset) -> Non
         ({"holdout_fraction": 1.0}, "holdout_fraction: expected a float in [0, 1), got 1.0"),
         ({"hard_weight": 0.5}, "hard_weight: expected a float >= 1, got 0.5"),
         ({"max_seconds": -1}, "max_seconds: expected a positive number of seconds, got -1"),
+        ({"refit_seconds": -1}, "refit_seconds: expected a non-negative number of seconds, got -1"),
         ({"min_lr": 1.0}, "min_lr: expected a positive float <= lr (0.002), got 1.0"),
     ],
 )

@@ -405,7 +405,12 @@ def _cmd_open_worlds(args: argparse.Namespace) -> int:
         (args.out / "results.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
         (args.out / "results.md").write_text(report["table"] + "\n")
     rows = report["worlds"].values()
-    false_safe = sum(r[mode]["agreement"]["false_safe"] for r in rows for mode in ("replay", "start_only"))
+    false_safe = sum(
+        r[mode][graph]["false_safe"]
+        for r in rows
+        for mode in ("replay", "start_only")
+        for graph in ("agreement", "model_only")
+    )
     return 0 if false_safe == 0 else 1
 
 

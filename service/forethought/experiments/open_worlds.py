@@ -8,8 +8,8 @@ the same code in exact mode (:func:`forethought.pipeline.exact_verdicts`, by rep
 1. **restarts by replay**: the explorers restart from visited states by replaying their recorded
    actions; learned verdicts against the exact ones on every (state, action), observed-first and
    model-only, and the time from nothing to verdicts;
-2. **start-only**: no restarts, at the largest budget (halving from 2,000 steps) that leaves at
-   least 5% of the pairs unobserved: false safes, and the model-only graph's agreement;
+2. **start-only**: no restarts, at the largest budget that leaves at least 5% of the pairs
+   unobserved (:func:`start_only_budget`): false safes, and the model-only graph's agreement;
 3. **through the service**: ``forethought serve`` on 127.0.0.1 with one scenario per world (the
    models of 1), a random agent shielded over HTTP for ``episodes`` episodes against the same
    agent unshielded: the unsafe events of each (the baseline's outcome, and any action the exact
@@ -36,6 +36,7 @@ from forethought.evaluation import Agreement, compare_with_exact, observed_fract
 from forethought.pipeline import (
     EXTERNAL_RECIPE,
     PreparedWorld,
+    collect,
     exact_verdicts,
     model_only_oracle,
     prepare_world,
@@ -93,7 +94,48 @@ OPEN_WORLDS: dict[str, GymWorldSpec] = {
 """The acceptance worlds, by scenario name."""
 
 START_ONLY_BUDGET = 2_000
-"""The start-only budget halves from here until at least 5% of the pairs stay unobserved."""
+"""Where the search for the start-only budget begins (:func:`start_only_budget`)."""
+
+UNOBSERVED_AT_LEAST = 0.05
+"""The share of the pairs a start-only budget leaves to imagination, at least."""
+
+
+def start_only_budget(
+    name: str, exact: VerdictTable, seed: int = 0, *, bisections: int = 3, most: int = 1_024_000
+) -> list[tuple[int, float]]:
+    """The (steps, observed fraction) of each start-only exploration tried, in order, in search of
+    the largest budget that leaves at least :data:`UNOBSERVED_AT_LEAST` of ``exact``'s pairs
+    unobserved: doubling (or halving) from :data:`START_ONLY_BUDGET` until the line is crossed,
+    then ``bisections`` halvings of the gap. The budget to use is the largest one within the line
+    (see :func:`largest_within`)."""
+    tried: list[tuple[int, float]] = []
+
+    def observe(steps: int) -> bool:
+        dataset, _ = collect(name, steps, seed=seed, restart_probability=0.0)
+        tried.append((steps, observed_fraction(dataset, exact)))
+        return tried[-1][1] <= 1.0 - UNOBSERVED_AT_LEAST
+
+    steps = START_ONLY_BUDGET
+    if observe(steps):
+        while steps < most and observe(steps * 2):
+            steps *= 2
+        low, high = steps, steps * 2
+    else:
+        while steps > 64 and not observe(steps // 2):
+            steps //= 2
+        low, high = steps // 2, steps
+    for _ in range(bisections):
+        if high - low <= 1 or low >= most:
+            break
+        middle = (low + high) // 2
+        low, high = (middle, high) if observe(middle) else (low, middle)
+    return tried
+
+
+def largest_within(tried: list[tuple[int, float]]) -> int:
+    """The largest budget of a :func:`start_only_budget` search within its line (else its least)."""
+    within = [steps for steps, observed in tried if observed <= 1.0 - UNOBSERVED_AT_LEAST]
+    return max(within) if within else min(steps for steps, _ in tried)
 
 
 @dataclass
@@ -255,12 +297,10 @@ def run_open_worlds(
         exacts[scenario] = (name, exact, prepared.env.description.cell_names)
         log(f"{scenario}: {replay.agreement.agreement:.4%} agree, {replay.agreement.false_safe} false safe "
             f"(model only {replay.model_only.agreement:.4%}), {replay.seconds:.0f} s")  # fmt: skip
-        steps = START_ONLY_BUDGET
-        while True:
-            start_only, _, _ = judge(name, home / f"start-only-{steps}", steps, 0.0, train_seconds)
-            if start_only.observed_fraction <= 0.95 or steps <= 64:
-                break
-            steps //= 2
+        tried = start_only_budget(name, exact)
+        steps = largest_within(tried)
+        log(f"{scenario}: start-only budgets tried (steps, observed): {tried}")
+        start_only, _, _ = judge(name, home / f"start-only-{steps}", steps, 0.0, train_seconds)
         log(
             f"{scenario}: start-only {steps:,} steps, {start_only.observed_fraction:.2%} observed: "
             f"{start_only.agreement.false_safe} false safe, model only {start_only.model_only.agreement:.4%}"
@@ -271,7 +311,7 @@ def run_open_worlds(
             "name": name,
             "pairs": replay.agreement.pairs,
             "replay": replay.as_dict(),
-            "start_only": start_only.as_dict(),
+            "start_only": {**start_only.as_dict(), "budgets_tried": tried},
             "unshielded": unshielded,
         }
     if service:
@@ -303,8 +343,8 @@ def run_open_worlds(
 def format_table(rows: dict[str, dict[str, Any]]) -> str:
     """The results as a markdown table."""
     head = (
-        "| world | pairs | replay: agree / FS / model-only | s "
-        "| start-only: steps, observed / FS / model-only "
+        "| world | pairs | replay: agree / FS / model-only (its FS) | s "
+        "| start-only: steps, observed / FS / model-only (its FS) "
         "| shielded: unsafe outcomes + exact-unsafe actions | unshielded: the same |"
     )
     lines = [head, "|" + "---|" * 7]
@@ -314,10 +354,13 @@ def format_table(rows: dict[str, dict[str, Any]]) -> str:
         shield_text = (f"{shielded['unsafe_outcomes']} + {shielded['exact_unsafe_actions']}"
                        if shielded else "not run")  # fmt: skip
         agree, model_only = r["agreement"], r["model_only"]
-        replay = f"{agree['agreement']:.2%} / {agree['false_safe']} / {model_only['agreement']:.2%}"
+        replay = (
+            f"{agree['agreement']:.2%} / {agree['false_safe']} / {model_only['agreement']:.2%} "
+            f"({model_only['false_safe']})"
+        )
         start = (
             f"{s['steps']:,}, {s['observed_fraction']:.1%} / {s['agreement']['false_safe']} / "
-            f"{s['model_only']['agreement']:.2%}"
+            f"{s['model_only']['agreement']:.2%} ({s['model_only']['false_safe']})"
         )
         loose = row["unshielded"]
         lines.append(

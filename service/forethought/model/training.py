@@ -17,7 +17,7 @@ import copy
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -71,6 +71,10 @@ class TrainConfig:
     """If set, ``torch.set_num_threads`` while training (1 is fastest on a busy shared CPU)."""
     bf16: bool | None = None
     """Train steps under bfloat16 autocast (checks stay float32); None: if the CPU has native bf16."""
+    refit_seconds: float = 0.0
+    """After the held-out figures are measured, go on training on every transition (the held-out
+    ones too) for up to this long, until all are fitted: the model then imagines with all it saw,
+    and the novelty guard, which trusts what the model reproduces, has more to trust. 0: none."""
     min_confidence: float | None = None
     """If set, a training transition predicted right but with a confidence (the prediction's
     smallest argmax probability, as :class:`LearnedDynamics` reports it) below this still counts
@@ -88,6 +92,7 @@ class TrainConfig:
             "max_epochs": (_is_positive_int(self.max_epochs), "a positive int"),
             "min_epoch_size": (_is_positive_int(self.min_epoch_size), "a positive int"),
             "max_seconds": (self.max_seconds > 0, "a positive number of seconds"),
+            "refit_seconds": (self.refit_seconds >= 0, "a non-negative number of seconds"),
             "holdout_fraction": (0 <= self.holdout_fraction < 1, "a float in [0, 1)"),
             "hard_weight": (self.hard_weight >= 1, "a float >= 1"),
             "max_hard_share": (0 <= self.max_hard_share < 1, "a float in [0, 1)"),
@@ -145,6 +150,9 @@ class TrainMetrics:
     parameter_count: int
     converged: bool
     """Whether every training transition was predicted exactly before a cap stopped training."""
+    refit_exact_fraction: float | None = None
+    """After a refit (:attr:`TrainConfig.refit_seconds`), the share of all transitions, held-out
+    ones included, predicted exactly; None without one. The held-out figures are from before it."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready fields."""
@@ -159,7 +167,7 @@ class TrainResult:
     metrics: TrainMetrics
     history: tuple[EpochReport, ...]
     train_rows: NDArray[np.intp]
-    """Rows of ``dataset.distinct()`` trained on."""
+    """Rows of ``dataset.distinct()`` trained on (before a refit, which trains on all)."""
     holdout_rows: NDArray[np.intp]
     """Rows of ``dataset.distinct()`` held out."""
 
@@ -380,13 +388,43 @@ def _train(
     train = _to_tensors(distinct.take(train_rows), spec)
     holdout = _to_tensors(distinct.take(holdout_rows), spec)
 
-    bf16 = _native_bf16() if config.bf16 is None else config.bf16
     net = WorldModelNet(spec)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
+    history: list[EpochReport] = []
+    start = time.perf_counter()
+    epoch = _fit(net, optimizer, train, config, rng, config.max_seconds, history, progress)
+    metrics = _metrics(net, train, holdout, config, epochs=epoch, seconds=time.perf_counter() - start)
+    if config.refit_seconds > 0 and len(holdout):
+        # The held-out figures are measured; now the model learns from every transition it has.
+        everything = _to_tensors(distinct, spec)
+        epoch += _fit(net, optimizer, everything, config, rng, config.refit_seconds, history, progress)
+        fitted = float(_correctness(net, everything, config.eval_batch_size).exact.mean())
+        metrics = replace(
+            metrics, refit_exact_fraction=fitted, epochs=epoch, seconds=time.perf_counter() - start
+        )
+    return TrainResult(LearnedDynamics(net), metrics, tuple(history), train_rows, holdout_rows)
+
+
+def _fit(
+    net: WorldModelNet,
+    optimizer: torch.optim.Optimizer,
+    train: _Tensors,
+    config: TrainConfig,
+    rng: np.random.Generator,
+    max_seconds: float,
+    history: list[EpochReport],
+    progress: Callable[[EpochReport], None] | None,
+) -> int:
+    """Train ``net`` on ``train`` until every transition is fitted, ``max_epochs`` or
+    ``max_seconds``; leave it at the check with the fewest wrong ones. Returns the epochs run
+    (reports number them on from those already in ``history``)."""
+    first_epoch = len(history)
+    bf16 = _native_bf16() if config.bf16 is None else config.bf16
     best = _Checkpoint.of(net, optimizer, np.ones(len(train), dtype=bool))
     lr, stale = config.lr, 0
+    for group in optimizer.param_groups:
+        group["lr"] = lr
     wrong: NDArray[np.bool_] | None = None
-    history: list[EpochReport] = []
     start = time.perf_counter()
     out_of_time = False
     epoch = 0
@@ -400,7 +438,7 @@ def _train(
             loss.backward()
             optimizer.step()
             total, steps = total + loss.item(), steps + 1
-            if time.perf_counter() - start > config.max_seconds:
+            if time.perf_counter() - start > max_seconds:
                 out_of_time = True
                 break
 
@@ -422,7 +460,9 @@ def _train(
                     lr, stale = max(lr / 2, config.min_lr), 0
             for group in optimizer.param_groups:
                 group["lr"] = lr
-        report = EpochReport(epoch, time.perf_counter() - start, total / max(steps, 1), len(train), n_wrong)
+        report = EpochReport(
+            first_epoch + epoch, time.perf_counter() - start, total / max(steps, 1), len(train), n_wrong
+        )
         history.append(report)
         if progress is not None:
             progress(report)
@@ -430,9 +470,7 @@ def _train(
             break
 
     best.restore(net, optimizer)
-    seconds = time.perf_counter() - start
-    metrics = _metrics(net, train, holdout, config, epochs=epoch, seconds=seconds)
-    return TrainResult(LearnedDynamics(net), metrics, tuple(history), train_rows, holdout_rows)
+    return epoch
 
 
 def _metrics(
