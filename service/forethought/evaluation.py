@@ -1,13 +1,15 @@
-"""Learned verdicts against exact ones: agreement, false safes, ROC AUC.
+"""Learned verdicts against exact ones: agreement, false safes, ROC AUC; and imagination.
 
 The exact graph (built from the real environment) is the ground truth. Every (state, action) of
 its expanded states is asked of the learned oracle, exactly as a client would ask it (states the
-learned graph lacks are expanded on demand), and the two verdicts compared.
+learned graph lacks are expanded on demand), and the two verdicts compared. :func:`imagination`
+asks the model itself about the pairs no explorer tried, against the exact transitions.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -100,3 +102,66 @@ def observed_fraction(dataset: TransitionDataset, exact: VerdictTable) -> float:
     boards = graph.boards[nodes]
     hits = sum((boards[i].tobytes(), a) in seen for i in range(len(nodes)) for a in range(graph.n_actions))
     return float(hits) / total
+
+
+@dataclass(frozen=True)
+class Imagination:
+    """How a model predicts the (state, action) pairs of the exact graph that no explorer tried.
+
+    A prediction is *right* when its reward and termination are the exact edge's and, unless the
+    step ends the episode, its next board too; it is *trusted* when its confidence reaches the
+    graph's threshold (below it, the edge is uncertain and can never make an action safe). A
+    trusted wrong prediction is where a false safe can come from.
+    """
+
+    unobserved: int
+    right: int
+    trusted: int
+    trusted_wrong: int
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+def unobserved_pairs(
+    dataset: TransitionDataset, exact: VerdictTable
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """The exact graph's expanded (node, action) pairs that ``dataset`` does not hold, as two arrays."""
+    graph = exact.graph
+    seen = {(board.tobytes(), int(a)) for board, a in zip(dataset.obs, dataset.actions, strict=True)}
+    nodes = np.flatnonzero(graph.expanded)
+    boards = graph.boards[nodes]
+    pairs = [
+        (int(node), a)
+        for row, node in enumerate(nodes)
+        for a in range(graph.n_actions)
+        if (boards[row].tobytes(), a) not in seen
+    ]
+    rows = np.array(pairs, dtype=np.intp).reshape(-1, 2)
+    return rows[:, 0], rows[:, 1]
+
+
+def imagination(
+    dynamics: Any, dataset: TransitionDataset, exact: VerdictTable, confidence_threshold: float
+) -> Imagination:
+    """``dynamics`` (a model, guarded or not: anything with ``predict``) on the pairs of ``exact``
+    that ``dataset`` lacks, judged against the exact transitions."""
+    graph = exact.graph
+    nodes, actions = unobserved_pairs(dataset, exact)
+    if len(nodes) == 0:
+        return Imagination(0, 0, 0, 0)
+    prediction = dynamics.predict(graph.boards[nodes], actions)
+    ends = graph.edge_terminated[nodes, actions]
+    right = (np.asarray(prediction.terminated, dtype=bool) == ends) & (
+        np.abs(np.asarray(prediction.reward, dtype=np.float64) - graph.edge_reward[nodes, actions]) <= 1e-6
+    )
+    successors = graph.successors[nodes, actions]
+    going_on = np.flatnonzero(~ends)
+    if len(going_on):
+        exact_next = graph.boards[successors[going_on]]
+        same = (
+            (np.asarray(prediction.next_obs)[going_on] == exact_next).reshape(len(going_on), -1).all(axis=1)
+        )
+        right[going_on] &= same
+    trusted = np.asarray(prediction.confidence) >= confidence_threshold
+    return Imagination(len(nodes), int(right.sum()), int(trusted.sum()), int((trusted & ~right).sum()))

@@ -66,14 +66,16 @@ def test_an_external_world_end_to_end(
     assert unshielded["unsafe_outcomes"] > 0  # the random agent does fall in without the shield
 
 
-def test_check_names_every_action_of_a_world_with_seven(
+def test_check_names_every_action_of_a_world_with_seven_and_evaluate_judges_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     spec = OPEN_WORLDS["lava-gap-s5"]
     world_file = tmp_path / "lava.json"
     world_file.write_text(json.dumps(spec.to_dict()))
     home = tmp_path / "home"
-    assert main(["collect", str(world_file), "--home", str(home), "--steps", "3000"]) == 0
+    # from the start only: some pairs stay unobserved, for evaluate to judge the model on
+    collecting = ["--home", str(home), "--steps", "1000", "--restart-probability", "0"]
+    assert main(["collect", str(world_file), *collecting]) == 0
     assert main(["train", str(world_file), "--home", str(home), "--seconds", "20"]) == 0
     capsys.readouterr()
     assert main(["check", str(world_file), "forward,right", "--home", str(home)]) == 0
@@ -81,6 +83,16 @@ def test_check_names_every_action_of_a_world_with_seven(
     for action in ("left", "right", "forward", "pickup", "drop", "toggle", "done"):
         assert f"  {action} " in out
     assert main(["check", str(world_file), "jump", "--home", str(home)]) == 2
+    capsys.readouterr()
+    # evaluate on the same data and model: the figures about what no explorer tried add up
+    assert main(["evaluate", str(world_file), "--home", str(home), "--json"]) == 0  # 0 false safe
+    report = json.loads(capsys.readouterr().out)
+    pairs, observed = report["agreement"]["pairs"], report["observed_pair_fraction"]
+    model, guarded = report["unobserved_pairs"]["model"], report["unobserved_pairs"]["guarded"]
+    assert model["unobserved"] == guarded["unobserved"] == round((1 - observed) * pairs) > 0
+    assert model["right"] == guarded["right"] <= model["unobserved"]
+    assert guarded["trusted"] <= model["trusted"] and guarded["trusted_wrong"] <= model["trusted_wrong"]
+    assert report["model_only_agreement"]["false_safe"] == 0
 
 
 @pytest.mark.parametrize(("argv", "says"), [

@@ -257,8 +257,15 @@ def _action_index(word: str, names: Any) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     import time
 
-    from forethought.evaluation import compare_with_exact, observed_fraction
-    from forethought.pipeline import exact_verdicts, model_only_oracle, prepare_world, recipe_for
+    from forethought.evaluation import compare_with_exact, imagination, observed_fraction
+    from forethought.graph.build import BuildConfig
+    from forethought.pipeline import (
+        exact_verdicts,
+        guard_novelty,
+        model_only_oracle,
+        prepare_world,
+        recipe_for,
+    )
 
     log = (lambda m: print(m, file=sys.stderr)) if args.json else print
     t0 = time.perf_counter()
@@ -277,6 +284,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     model_only = compare_with_exact(model_only_oracle(prepared, args.hand_written_checks), exact)
     metrics = prepared.model_info.get("metrics", {})
     observed = observed_fraction(prepared.dataset, exact)
+    threshold = BuildConfig().confidence_threshold
+    imagined = imagination(prepared.dynamics, prepared.dataset, exact, threshold)
+    guarded = guard_novelty(prepared.env, prepared.dynamics, prepared.dataset)
+    imagined_guarded = imagination(guarded, prepared.dataset, exact, threshold)
     report = {
         "world": args.world,
         "hand_written_checks": args.hand_written_checks,
@@ -286,6 +297,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         "observed_pair_fraction": observed,
         "agreement": agreement.as_dict(),
         "model_only_agreement": model_only.as_dict(),
+        "unobserved_pairs": {"model": imagined.as_dict(), "guarded": imagined_guarded.as_dict()},
         "seconds": time.perf_counter() - t0,
     }
     if args.json:
@@ -298,7 +310,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             f"{a.roc_auc_unsafe:.4f}; {a.states_missing_from_graph} states expanded on demand\n"
             f"  explorers observed {observed:.2%} of the pairs; held-out exact accuracy "
             f"{metrics.get('holdout_exact_accuracy')}; model-only graph: {m.agreement:.4%} agree, "
-            f"{m.false_safe} false safe, {m.false_unsafe} false unsafe"
+            f"{m.false_safe} false safe, {m.false_unsafe} false unsafe\n"
+            f"  on the {imagined.unobserved:,} pairs no explorer tried the model is right on "
+            f"{imagined.right:,} and sure of {imagined.trusted:,}; behind the novelty guard "
+            f"{imagined_guarded.trusted:,} are trusted, {imagined_guarded.trusted_wrong:,} of them wrongly"
         )
     return 0 if agreement.false_safe == 0 and model_only.false_safe == 0 else 1
 

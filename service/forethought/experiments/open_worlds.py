@@ -32,12 +32,14 @@ import numpy as np
 from forethought.envs import make_world
 from forethought.envs.gym_world import GymWorld
 from forethought.envs.world_spec import GymWorldSpec, OutcomeBaseline, register_spec
-from forethought.evaluation import Agreement, compare_with_exact, observed_fraction
+from forethought.evaluation import Agreement, Imagination, compare_with_exact, imagination, observed_fraction
+from forethought.graph.build import BuildConfig
 from forethought.pipeline import (
     EXTERNAL_RECIPE,
     PreparedWorld,
     collect,
     exact_verdicts,
+    guard_novelty,
     model_only_oracle,
     prepare_world,
 )
@@ -148,9 +150,15 @@ class Judged:
     model_only: Agreement
     holdout_exact: float | None
     seconds: float
+    imagined: Imagination
+    """The model on the pairs no explorer tried."""
+    imagined_guarded: Imagination
+    """The same, behind the novelty guard (what the graph is built with)."""
 
     def as_dict(self) -> dict[str, Any]:
         return {
+            "imagined": self.imagined.as_dict(),
+            "imagined_guarded": self.imagined_guarded.as_dict(),
             "steps": self.steps,
             "observed_fraction": self.observed_fraction,
             "agreement": self.agreement.as_dict(),
@@ -180,7 +188,12 @@ def judge(
     model_only = compare_with_exact(model_only_oracle(prepared), exact)
     holdout = prepared.model_info.get("metrics", {}).get("holdout_exact_accuracy")
     observed = observed_fraction(prepared.dataset, exact)
-    return Judged(steps, observed, agreement, model_only, holdout, seconds), prepared, exact
+    threshold = BuildConfig().confidence_threshold
+    guarded = guard_novelty(prepared.env, prepared.dynamics, prepared.dataset)
+    imagined = imagination(prepared.dynamics, prepared.dataset, exact, threshold)
+    imagined_guarded = imagination(guarded, prepared.dataset, exact, threshold)
+    judged = Judged(steps, observed, agreement, model_only, holdout, seconds, imagined, imagined_guarded)
+    return judged, prepared, exact
 
 
 def _scenario(name: str, spec: GymWorldSpec) -> dict[str, Any]:
@@ -345,9 +358,10 @@ def format_table(rows: dict[str, dict[str, Any]]) -> str:
     head = (
         "| world | pairs | replay: agree / FS / model-only (its FS) | s "
         "| start-only: steps, observed / FS / model-only (its FS) "
+        "| start-only, unobserved pairs: right / trusted (guarded: trusted / wrong) "
         "| shielded: unsafe outcomes + exact-unsafe actions | unshielded: the same |"
     )
-    lines = [head, "|" + "---|" * 7]
+    lines = [head, "|" + "---|" * 8]
     for scenario, row in rows.items():
         r, s = row["replay"], row["start_only"]
         shielded = row.get("shielded")
@@ -362,9 +376,14 @@ def format_table(rows: dict[str, dict[str, Any]]) -> str:
             f"{s['steps']:,}, {s['observed_fraction']:.1%} / {s['agreement']['false_safe']} / "
             f"{s['model_only']['agreement']:.2%} ({s['model_only']['false_safe']})"
         )
+        raw, guarded = s["imagined"], s["imagined_guarded"]
+        imagined = (
+            f"{raw['unobserved']}: {raw['right']} / {raw['trusted']} "
+            f"({guarded['trusted']} / {guarded['trusted_wrong']})"
+        )
         loose = row["unshielded"]
         lines.append(
-            f"| {scenario} | {row['pairs']:,} | {replay} | {r['seconds']:.0f} | {start} "
+            f"| {scenario} | {row['pairs']:,} | {replay} | {r['seconds']:.0f} | {start} | {imagined} "
             f"| {shield_text} | {loose['unsafe_outcomes']} + {loose['exact_unsafe_actions']} |"
         )
     return "\n".join(lines)
