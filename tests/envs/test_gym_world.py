@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from forethought.data.dataset import TransitionDataset
 from forethought.envs import GymWorldSpec, make_world
 from forethought.envs.codebook import CellCodebook
 from forethought.envs.gym_world import GymWorld, RewardClasses
@@ -145,6 +146,20 @@ def test_a_slippery_lake_is_refused_as_nondeterministic() -> None:
     with pytest.raises(NondeterministicWorldError, match="nondeterministic") as caught:
         collect(name, 4_000, restart_probability=0.0)
     assert "action" in str(caught.value)
+
+
+def test_data_with_two_outcomes_for_one_state_and_action_is_refused_naming_them() -> None:
+    board = np.zeros((1, 2, 3), np.uint8)
+    after = np.stack([board[0], board[0] + 1, board[0]])
+    data = TransitionDataset(
+        np.repeat(board, 3, axis=0), np.array([1, 1, 0]), after, np.zeros(3, np.float32), np.zeros(3, bool)
+    )
+    with pytest.raises(NondeterministicWorldError) as caught:
+        data.require_deterministic("recording", "recording of my-world")
+    assert caught.value.field == "recording"
+    assert str(caught.value).startswith("recording of my-world is nondeterministic: action 1 ")
+    assert "(transitions 0 and 1)" in str(caught.value)
+    data.take(np.array([0, 2])).require_deterministic("recording", "fine")  # one outcome each
 
 
 class _Drifting(gym.Env[np.ndarray, np.int64]):

@@ -32,8 +32,6 @@ from forethought_client import Client
 
 from .conftest import LiveService, start_service, wait_ready
 
-pytest.importorskip("minigrid")
-
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "own_world_minigrid.py"
 TOKEN = "s3cret"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

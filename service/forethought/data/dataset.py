@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from forethought.errors import ArtifactFormatError
+from forethought.errors import ArtifactFormatError, NondeterministicWorldError
 
 _FORMAT = "forethought.transitions/1"
 
@@ -87,6 +87,31 @@ class TransitionDataset:
         differs |= (self.rewards != self.rewards[lead]) | (self.terminated != self.terminated[lead])
         rows = np.flatnonzero(differs)
         return None if len(rows) == 0 else (int(lead[rows[0]]), int(rows[0]))
+
+    def require_deterministic(self, field: str, source: str) -> None:
+        """Refuse data with two outcomes for one (state, action) (:meth:`first_conflict`).
+
+        Args:
+            field: what the error names as the bad input ("world", "recording").
+            source: what the message says the data came from ("world NAME", "recording of NAME").
+
+        Raises:
+            NondeterministicWorldError: naming the action and the two rows.
+        """
+        conflict = self.first_conflict()
+        if conflict is None:
+            return
+        first, second = conflict
+        action = int(self.actions[first])
+        raise NondeterministicWorldError(
+            field,
+            "a deterministic world (one outcome per state and action)",
+            f"two outcomes of action {action} in one state (transitions {first} and {second})",
+            message=(
+                f"{source} is nondeterministic: action {action} in the same state gave two outcomes "
+                f"(transitions {first} and {second}); Forethought learns deterministic worlds only"
+            ),
+        )
 
     def digest(self) -> str:
         """sha256 over the arrays' bytes (shape and dtype included)."""

@@ -18,7 +18,6 @@ from numpy.typing import NDArray
 
 from forethought.data.dataset import TransitionDataset
 from forethought.envs.base import GridState, GridWorldEnv
-from forethought.errors import NondeterministicWorldError
 
 
 class VisitedStates:
@@ -149,19 +148,7 @@ def explore(
     codebook = getattr(probe, "codebook", None)
     cell_names = tuple(codebook.names) if codebook is not None else ()
     data = TransitionDataset(obs_buf, act_buf, next_buf, rew_buf, term_buf, env_id, cell_names)
-    conflict = data.first_conflict()
-    if conflict is not None:
-        first, other = conflict
-        raise NondeterministicWorldError(
-            "world",
-            "a deterministic world (one outcome per state and action)",
-            f"two outcomes of action {int(data.actions[first])} in one state (rows {first} and {other})",
-            message=(
-                f"world {env_id} is nondeterministic: action {int(data.actions[first])} in the same state "
-                f"gave two outcomes (explored transitions {first} and {other}); Forethought learns "
-                "deterministic worlds only"
-            ),
-        )
+    data.require_deterministic("world", f"world {env_id}")
     distinct = data.distinct()
     states = {b.tobytes() for b in np.concatenate([data.obs, data.next_obs])}
     return data, Coverage(total_steps, len(data), len(states), len(distinct))

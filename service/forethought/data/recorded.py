@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from forethought.baseline import Baseline
 from forethought.data.dataset import TransitionDataset
 from forethought.envs.recorded_world import RecordedWorld, Recording, encode_recording
-from forethought.errors import NondeterministicWorldError
 
 __all__ = ["RecordedExperience", "open_recording"]
 
@@ -51,16 +50,5 @@ def open_recording(
         name,
         encoded.world.description.cell_names,
     )
-    conflict = data.first_conflict()
-    if conflict is not None:
-        first, second = conflict
-        raise NondeterministicWorldError(
-            "recording",
-            "a deterministic world (the same state and action always give the same outcome)",
-            f"transitions {first} and {second}",
-            message=(
-                f"recording of {name} is nondeterministic: transitions {first} and {second} take "
-                f"action {int(encoded.actions[first])} in the same state and differ in outcome"
-            ),
-        )
+    data.require_deterministic("recording", f"recording of {name}")
     return RecordedExperience(encoded.world, data.distinct(), encoded.recording_digest)
