@@ -420,7 +420,16 @@ def _fit(
     (reports number them on from those already in ``history``)."""
     first_epoch = len(history)
     bf16 = _native_bf16() if config.bf16 is None else config.bf16
-    best = _Checkpoint.of(net, optimizer, np.ones(len(train), dtype=bool))
+    # A fresh net gets everything wrong; a net trained before (a refit) starts as the best so
+    # far, so that fitting more can never hand back a model worse than the one it began with.
+    wrong_now = (
+        np.ones(len(train), dtype=bool)
+        if not history
+        else _correctness(net, train, config.eval_batch_size).wrong(config.min_confidence)
+    )
+    best = _Checkpoint.of(net, optimizer, wrong_now)
+    if not wrong_now.any():
+        return 0
     lr, stale = config.lr, 0
     for group in optimizer.param_groups:
         group["lr"] = lr
