@@ -80,6 +80,19 @@ def test_a_refit_learns_the_held_out_transitions_too(push_data: TransitionDatase
     )
 
 
+@pytest.mark.slow
+def test_a_refit_hands_back_no_model_worse_than_the_one_it_began_with(push_data: TransitionDataset) -> None:
+    spec = ModelSpec((6, 6), n_cell_values=5, n_actions=4, reward_values=(-1.0, 10.0), conv_channels=32)
+    # a refit far too short to fit anything new: whatever its one step does, it keeps the better
+    result = train_world_model(push_data, spec, TrainConfig(max_seconds=120, refit_seconds=1e-3))
+    m = result.metrics
+    assert m.holdout_exact_accuracy is not None and m.refit_exact_fraction is not None
+    before = (m.n_train * m.train_exact_fraction + m.n_holdout * m.holdout_exact_accuracy) / (
+        m.n_train + m.n_holdout
+    )
+    assert m.refit_exact_fraction >= before - 1e-9
+
+
 def test_same_seed_same_model(push_data: TransitionDataset) -> None:
     spec = ModelSpec((6, 6), n_cell_values=5, n_actions=4, reward_values=(-1.0, 10.0), conv_channels=8)
     config = TrainConfig(max_epochs=2, min_epoch_size=256, seed=3)
