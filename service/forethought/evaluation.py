@@ -94,14 +94,10 @@ def compare_with_exact(learned: Oracle, exact: VerdictTable) -> Agreement:
 def observed_fraction(dataset: TransitionDataset, exact: VerdictTable) -> float:
     """The share of the exact graph's (state, action) pairs that the explorers observed."""
     graph = exact.graph
-    nodes = np.flatnonzero(graph.expanded)
-    total = len(nodes) * graph.n_actions
+    total = int(np.count_nonzero(graph.expanded)) * graph.n_actions
     if total == 0:
         return 1.0
-    seen = {(board.tobytes(), int(a)) for board, a in zip(dataset.obs, dataset.actions, strict=True)}
-    boards = graph.boards[nodes]
-    hits = sum((boards[i].tobytes(), a) in seen for i in range(len(nodes)) for a in range(graph.n_actions))
-    return float(hits) / total
+    return 1.0 - len(unobserved_pairs(dataset, exact)[0]) / total
 
 
 @dataclass(frozen=True)
