@@ -392,12 +392,14 @@ def _train(
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
     history: list[EpochReport] = []
     start = time.perf_counter()
-    epoch = _fit(net, optimizer, train, config, rng, config.max_seconds, history, progress)
+    epoch = _fit(net, optimizer, train, config, rng, config.max_seconds, history, progress, refit=False)
     metrics = _metrics(net, train, holdout, config, epochs=epoch, seconds=time.perf_counter() - start)
     if config.refit_seconds > 0 and len(holdout):
         # The held-out figures are measured; now the model learns from every transition it has.
         everything = _to_tensors(distinct, spec)
-        epoch += _fit(net, optimizer, everything, config, rng, config.refit_seconds, history, progress)
+        epoch += _fit(
+            net, optimizer, everything, config, rng, config.refit_seconds, history, progress, refit=True
+        )
         fitted = float(_correctness(net, everything, config.eval_batch_size).exact.mean())
         metrics = replace(
             metrics, refit_exact_fraction=fitted, epochs=epoch, seconds=time.perf_counter() - start
@@ -414,17 +416,20 @@ def _fit(
     max_seconds: float,
     history: list[EpochReport],
     progress: Callable[[EpochReport], None] | None,
+    *,
+    refit: bool,
 ) -> int:
     """Train ``net`` on ``train`` until every transition is fitted, ``max_epochs`` or
     ``max_seconds``; leave it at the check with the fewest wrong ones. Returns the epochs run
-    (reports number them on from those already in ``history``)."""
+    (reports number them on from those already in ``history``). ``refit``: ``net`` was trained
+    before, on part of ``train``."""
     first_epoch = len(history)
     bf16 = _native_bf16() if config.bf16 is None else config.bf16
     # A fresh net gets everything wrong; a net trained before (a refit) starts as the best so
     # far, so that fitting more can never hand back a model worse than the one it began with.
     wrong_now = (
         np.ones(len(train), dtype=bool)
-        if not history
+        if not refit
         else _correctness(net, train, config.eval_batch_size).wrong(config.min_confidence)
     )
     best = _Checkpoint.of(net, optimizer, wrong_now)
