@@ -179,6 +179,39 @@ class ShieldWrapper(gym.Wrapper[Any, np.int64, Any, np.int64], gym.utils.RecordC
         return verdicts
 
 
+def _one_copy(batch: Any, i: int) -> Any:
+    """Copy ``i`` of a vector env's batched observation: row ``i`` of every array in it."""
+    if isinstance(batch, dict):
+        return {key: _one_copy(value, i) for key, value in batch.items()}
+    if isinstance(batch, tuple):
+        return tuple(_one_copy(value, i) for value in batch)
+    return batch[i]
+
+
+def _batched_mapping(
+    state_fn: StateFn | None, observation: StateFn | None, shield: Shield, copies: int
+) -> Callable[[Any], Any] | None:
+    """The vector wrapper's one ``obs (B, ...) -> boards (B, H, W)``: ``state_fn`` itself, or a
+    per-copy mapping (the wrapper's ``observation`` or the shield's) applied to each copy."""
+    given = [f for f in (state_fn, observation, shield.observation) if f is not None]
+    if len(given) > 1:
+        raise InvalidInputError(
+            "observation",
+            "one mapping: state_fn (batched), observation (per copy) or the shield's",
+            f"{len(given)} mappings",
+        )
+    if given and not callable(given[0]):
+        raise InvalidInputError("observation", "a callable: raw observation -> board", given[0])
+    if state_fn is not None or not given:
+        return state_fn
+    per_copy = given[0]
+
+    def boards(obs: Any) -> NDArray[Any]:
+        return np.stack([np.asarray(per_copy(_one_copy(obs, i))) for i in range(copies)])
+
+    return boards
+
+
 class ShieldVectorWrapper(VectorWrapper[Any, Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
     """Shield a vector environment: one batched query per step for all copies.
 
@@ -191,7 +224,12 @@ class ShieldVectorWrapper(VectorWrapper[Any, Any, Any, Any, Any], gym.utils.Reco
         env: a vector environment whose single action space is ``Discrete(n)``.
         shield: the shield; without a value function the step uses the binary mask batch.
         info_key: where the wrapper writes into ``info``.
-        state_fn: ``obs (B, ...) -> boards (B, H, W)`` (None: the observations are the boards).
+        state_fn: ``obs (B, ...) -> boards (B, H, W)``, the batched observation at once.
+        observation: one copy's raw observation -> its board (e.g. ``lambda obs:
+            encoder.encode(obs["image"])``), applied to each copy: the batched observation is split
+            along its first axis (inside dicts and tuples, as vector envs batch them). A shield's
+            own ``observation`` mapping is applied the same way. At most one of the three; none:
+            the observations are the boards.
     """
 
     def __init__(
@@ -201,6 +239,7 @@ class ShieldVectorWrapper(VectorWrapper[Any, Any, Any, Any, Any], gym.utils.Reco
         *,
         info_key: str = "shield",
         state_fn: StateFn | None = None,
+        observation: StateFn | None = None,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, info_key=info_key)
         VectorWrapper.__init__(self, env)
@@ -209,7 +248,7 @@ class ShieldVectorWrapper(VectorWrapper[Any, Any, Any, Any, Any], gym.utils.Reco
         self.n_actions = _check_space(env.single_action_space, "env.single_action_space")
         self.shield = shield
         self.info_key = _check_key(info_key)
-        self.state_fn = state_fn
+        self.state_fn = _batched_mapping(state_fn, observation, shield, env.num_envs)
         self._mode = AutoresetMode(env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP))
         if self._mode == AutoresetMode.DISABLED:
             raise InvalidInputError("env.metadata['autoreset_mode']", "NEXT_STEP or SAME_STEP", self._mode)

@@ -124,3 +124,50 @@ def test_the_vector_wrapper_one_query_per_step(mode: AutoresetMode) -> None:
     # actions are ignored): nothing is asked then. Otherwise one batch per step.
     assert unchecked_steps == (2 if mode == AutoresetMode.NEXT_STEP else 0)
     assert env.shield.stats.queries == 25 - unchecked_steps
+
+
+class _DictCorridor(gym.ObservationWrapper):  # type: ignore[type-arg]
+    """The corridor observed as a dict: the board under "grid", beside something else."""
+
+    def __init__(self, start: int) -> None:
+        super().__init__(Corridor(start=start))
+        grid = self.env.observation_space
+        self.observation_space = gym.spaces.Dict({"grid": grid, "steps": gym.spaces.Discrete(100)})
+
+    def observation(self, observation: np.ndarray) -> dict[str, object]:
+        return {"grid": observation, "steps": self.env.unwrapped.t}  # type: ignore[attr-defined]
+
+
+def _dict_corridors(copies: int = 3) -> gym.vector.SyncVectorEnv:
+    return gym.vector.SyncVectorEnv([lambda i=i: _DictCorridor(start=i + 1) for i in range(copies)])
+
+
+@pytest.mark.parametrize("whose", ["wrapper", "shield"])
+def test_the_vector_wrapper_maps_each_copys_raw_observation(whose: str) -> None:
+    def grid(obs: dict[str, np.ndarray]) -> np.ndarray:
+        assert obs["grid"].shape == (1, 5)  # one copy's observation, not the batch
+        return obs["grid"]
+
+    if whose == "wrapper":
+        env = ShieldVectorWrapper(_dict_corridors(), toy_shield(), observation=grid)
+    else:
+        env = ShieldVectorWrapper(_dict_corridors(), toy_shield(observation=grid))
+    env.reset(seed=0)
+    assert env.action_masks().tolist() == [[1, 1, 1], [1, 1, 1], [1, 0, 1]]
+    _, _, _, _, info = env.step(np.full(3, RIGHT))
+    assert info["shield"]["intervened"].tolist() == [False, False, True]  # the edge: stepped back
+    assert env.shield.stats.queries == 1  # action_masks and the step shared it
+    assert env.action_masks().tolist() == [[1, 1, 1], [1, 0, 1], [1, 1, 1]]  # the copies moved
+    assert env.shield.stats.queries == 2
+
+
+def test_the_vector_wrapper_takes_one_mapping() -> None:
+    def grid(obs: dict[str, np.ndarray]) -> np.ndarray:
+        return obs["grid"]
+
+    with pytest.raises(InvalidInputError, match="one mapping"):
+        ShieldVectorWrapper(_dict_corridors(), toy_shield(observation=grid), observation=grid)
+    with pytest.raises(InvalidInputError, match="one mapping"):
+        ShieldVectorWrapper(_dict_corridors(), toy_shield(), observation=grid, state_fn=grid)
+    with pytest.raises(InvalidInputError, match="a callable"):
+        ShieldVectorWrapper(_dict_corridors(), toy_shield(), observation="grid")  # type: ignore[arg-type]
