@@ -200,8 +200,10 @@ def _batched_mapping(
             "one mapping: state_fn (batched), observation (per copy) or the shield's",
             f"{len(given)} mappings",
         )
-    if given and not callable(given[0]):
-        raise InvalidInputError("observation", "a callable: raw observation -> board", given[0])
+    if state_fn is not None and not callable(state_fn):
+        raise InvalidInputError("state_fn", "a callable: batched observation -> boards", state_fn)
+    if observation is not None and not callable(observation):
+        raise InvalidInputError("observation", "a callable: raw observation -> board", observation)
     if state_fn is not None or not given:
         return state_fn
     per_copy = given[0]

@@ -169,5 +169,9 @@ def test_the_vector_wrapper_takes_one_mapping() -> None:
         ShieldVectorWrapper(_dict_corridors(), toy_shield(observation=grid), observation=grid)
     with pytest.raises(InvalidInputError, match="one mapping"):
         ShieldVectorWrapper(_dict_corridors(), toy_shield(), observation=grid, state_fn=grid)
-    with pytest.raises(InvalidInputError, match="a callable"):
+    with pytest.raises(InvalidInputError, match="a callable") as caught:
         ShieldVectorWrapper(_dict_corridors(), toy_shield(), observation="grid")  # type: ignore[arg-type]
+    assert caught.value.field == "observation"
+    with pytest.raises(InvalidInputError, match="a callable") as caught:
+        ShieldVectorWrapper(_dict_corridors(), toy_shield(), state_fn="grid")  # type: ignore[arg-type]
+    assert caught.value.field == "state_fn"
