@@ -23,7 +23,7 @@ from forethought.experiments.open_worlds import (
 )
 from forethought.pipeline import exact_verdicts
 
-TRAIN_SECONDS = 45.0
+TRAIN_SECONDS = 25.0
 
 
 def test_the_start_only_budget_is_the_largest_that_leaves_5_percent_unobserved() -> None:
