@@ -23,8 +23,6 @@ from forethought_client.wire import RECORDING_MEDIA_TYPE
 
 from .conftest import LiveService, start_service, wait_ready
 
-pytest.importorskip("minigrid")
-
 WORLD = "MiniGrid-LavaGapS5-v0"
 STEPS = 20_000
 LIMIT = 1 << 20  # max_recording_bytes of the service under test
