@@ -37,7 +37,15 @@ from forethought.graph.build import BuildConfig
 from forethought.model.network import ModelSpec
 from forethought.model.novelty import NoveltyGuardedDynamics
 from forethought.model.training import train_world_model
-from forethought.pipeline import EXTERNAL_RECIPE, collect, exact_verdicts, imagine, make_oracle, validity_for
+from forethought.pipeline import (
+    EXTERNAL_RECIPE,
+    adopt_dataset,
+    collect,
+    exact_verdicts,
+    imagine,
+    make_oracle,
+    validity_for,
+)
 
 THRESHOLD = BuildConfig().confidence_threshold
 
@@ -79,13 +87,18 @@ class EnsembleTrust:
         return self._trust(obs, actions, prediction), found
 
 
-def probe(world: str, steps: int, positional: bool, members: int, seconds: float) -> dict[str, Any]:
+def probe(
+    world: str, steps: int, positional: bool, members: int, seconds: float, conv_layers: int | None = None
+) -> dict[str, Any]:
     """Train ``members`` models on one start-only dataset of ``world``; judge every way of trusting."""
     name = register_spec(OPEN_WORLDS[world])
     env = make_world(name)
-    exact = exact_verdicts(env)
     dataset, _ = collect(name, steps, seed=0, restart_probability=0.0)
+    adopt_dataset(env, dataset)  # the exact graph in the dataset's cell codes
+    exact = exact_verdicts(env)
     spec = replace(ModelSpec.from_description(env.description), positional=positional)
+    if conv_layers is not None:
+        spec = replace(spec, conv_layers=conv_layers)
     trained, fits = [], []
     for seed in range(members):
         t0 = time.perf_counter()
@@ -104,6 +117,7 @@ def probe(world: str, steps: int, positional: bool, members: int, seconds: float
         ways[f"guard+ens{k}"] = EnsembleTrust(trained[:k], guard, ask_guard=True)
         ways[f"ens{k}"] = EnsembleTrust(trained[:k], guard, ask_guard=False)
     report: dict[str, Any] = {"world": world, "steps": steps, "positional": positional,
+                              "conv_layers": spec.conv_layers,
                               "observed": observed_fraction(dataset, exact), "members": fits}  # fmt: skip
     for way, dynamics in ways.items():
         imagined = imagination(dynamics, dataset, exact, THRESHOLD)
@@ -124,8 +138,11 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=EXTERNAL_RECIPE.train_seconds)
     parser.add_argument("--no-positional", dest="positional", action="store_false",
                         help="train without the learned position map")  # fmt: skip
+    parser.add_argument("--conv-layers", type=int, default=None,
+                        help="3x3 convolutions of the model (default: the recipe's)")  # fmt: skip
     args = parser.parse_args()
-    print(json.dumps(probe(args.world, args.steps, args.positional, args.members, args.seconds)))
+    report = probe(args.world, args.steps, args.positional, args.members, args.seconds, args.conv_layers)
+    print(json.dumps(report))
 
 
 if __name__ == "__main__":

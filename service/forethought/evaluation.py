@@ -8,6 +8,7 @@ asks the model itself about the pairs no explorer tried, against the exact trans
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -15,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from forethought.data.dataset import TransitionDataset
+from forethought.errors import InvalidInputError
 from forethought.oracle import Oracle
 from forethought.verdicts.verdicts import VerdictTable
 
@@ -56,8 +58,36 @@ def roc_auc(labels: NDArray[np.bool_], scores: NDArray[np.float64]) -> float:
     return float(u / (positives * negatives))
 
 
+def check_same_codes(exact: VerdictTable, cell_names: Sequence[str], field: str) -> None:
+    """Refuse to compare boards whose codes mean different cells.
+
+    A world we did not write codes its cells in the order it first meets them: an exact graph
+    built by one instance and a dataset explored by another can give the agent's four headings
+    other codes, and every comparison between them would be silently wrong. The codes both know
+    must name the same cells (either may know more); a side without names is not checked.
+
+    Raises:
+        InvalidInputError: a code the two name differently (``field`` names the learner's side).
+    """
+    exact_names = exact.graph.info.get("cell_names") or ()
+    shared = min(len(exact_names), len(cell_names))
+    for code in range(shared):
+        if exact_names[code] != cell_names[code]:
+            raise InvalidInputError(
+                field,
+                f"the exact graph's cell codes (code {code} is {exact_names[code]!r}; give the world "
+                "the learner's codes before building it: pipeline.adopt_dataset)",
+                f"code {code} = {cell_names[code]!r}",
+            )
+
+
 def compare_with_exact(learned: Oracle, exact: VerdictTable) -> Agreement:
-    """Ask ``learned`` about every expanded state of the exact graph and compare."""
+    """Ask ``learned`` about every expanded state of the exact graph and compare.
+
+    Raises:
+        InvalidInputError: the two code cells differently (see :func:`check_same_codes`).
+    """
+    check_same_codes(exact, learned.description.cell_names, "learned")
     graph = exact.graph
     nodes = np.flatnonzero(graph.expanded)
     boards = graph.boards[nodes]
@@ -122,7 +152,12 @@ class Imagination:
 def unobserved_pairs(
     dataset: TransitionDataset, exact: VerdictTable
 ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """The exact graph's expanded (node, action) pairs that ``dataset`` does not hold, as two arrays."""
+    """The exact graph's expanded (node, action) pairs that ``dataset`` does not hold, as two arrays.
+
+    Raises:
+        InvalidInputError: the two code cells differently (see :func:`check_same_codes`).
+    """
+    check_same_codes(exact, dataset.cell_names, "dataset")
     graph = exact.graph
     seen = {(board.tobytes(), int(a)) for board, a in zip(dataset.obs, dataset.actions, strict=True)}
     nodes = np.flatnonzero(graph.expanded)

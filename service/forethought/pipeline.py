@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -133,13 +133,18 @@ def collect(
     n_explorers: int = 16,
     noops: bool | None = None,
     progress: Callable[[int], None] | None = None,
+    cell_names: Sequence[str] = (),
 ) -> tuple[TransitionDataset, Coverage]:
     """Random exploration of a world (16 explorers).
 
     A world we did not write restarts from visited states by replaying their recorded actions:
     its explorers are siblings that share the recorded prefixes and the learned cell codebook.
+    That codebook starts from ``cell_names`` when given (an exact graph's, to compare the data
+    with it code for code); new cells get the next codes.
     """
     first = open_world(env_id, noops)
+    if cell_names and isinstance(first, GymWorld):
+        first.codebook.extend_to(tuple(cell_names))
     make_env = first.sibling if isinstance(first, GymWorld) else (lambda: open_world(env_id, noops))
     return explore(
         make_env,
@@ -205,8 +210,13 @@ def imagine(
 
 
 def exact_graph(env: GridWorldEnv, max_nodes: int = 2_000_000) -> ImaginedGraph:
-    """The ground-truth graph, built by the same code from the real environment."""
-    return build_graph(
+    """The ground-truth graph, built by the same code from the real environment.
+
+    Its ``info["cell_names"]`` says what its board codes mean: a world we did not write codes its
+    cells in the order it first meets them, so the evaluation checks a learner codes them alike
+    (give the world its dataset's codes first: :func:`adopt_dataset`).
+    """
+    graph = build_graph(
         env.start_board,
         ExactDynamics(env),
         env.description.n_actions,
@@ -215,6 +225,8 @@ def exact_graph(env: GridWorldEnv, max_nodes: int = 2_000_000) -> ImaginedGraph:
         n_values=256 if isinstance(env, GymWorld) else None,
         info={"env_id": env.description.name, "exact": True},
     )
+    graph.info["cell_names"] = list(env.description.cell_names)  # as met by the build
+    return graph
 
 
 def exact_verdicts(env: GridWorldEnv, baselines: list[Baseline] | None = None) -> VerdictTable:

@@ -113,7 +113,8 @@ def start_only_budget(
     tried: list[tuple[int, float]] = []
 
     def observe(steps: int) -> bool:
-        dataset, _ = collect(name, steps, seed=seed, restart_probability=0.0)
+        codes = exact.graph.info.get("cell_names", ())  # the data coded as the exact graph is
+        dataset, _ = collect(name, steps, seed=seed, restart_probability=0.0, cell_names=codes)
         tried.append((steps, observed_fraction(dataset, exact)))
         return tried[-1][1] <= 1.0 - UNOBSERVED_AT_LEAST
 
