@@ -4,11 +4,11 @@
     .venv/bin/python scripts/ensemble_trust_probe.py frozen-lake-8x8 72000 --no-positional
 
 One world of the open-worlds table, explored from the start only for the given steps (the table's
-start-only budgets are in results/open_worlds/results.json). ``--members`` models of the external
-recipe (seeds 0, 1, ...) are trained on the same data. For each way of trusting a prediction, the
-script prints how the model does on the pairs no explorer tried (unobserved, right, trusted,
-trusted and wrong) and how the model-only graph agrees with the exact verdicts (and its false
-safes):
+start-only budgets are in results/open_worlds/results.json), exploration seed ``--seed`` s.
+``--members`` models of the external recipe (seeds s, s + 1, ...) are trained on the same data.
+For each way of trusting a prediction, the script prints how the model does on the pairs no
+explorer tried (unobserved, right, trusted, trusted and wrong) and how the model-only graph
+agrees with the exact verdicts (and its false safes):
 
 * ``raw``: member 0 alone, trusted wherever it is sure;
 * ``guard``: member 0 behind the novelty guard (what the service builds with);
@@ -16,7 +16,7 @@ safes):
   same step, each at least as sure as the graph's threshold;
 * ``ensK``: the same agreement asked of every pair, the guard not consulted.
 
-docs/your-own-world.md quotes what it measured ("An ensemble does not tell it either").
+docs/your-own-world.md quotes what it measured ("An ensemble, measured").
 """
 
 from __future__ import annotations
@@ -88,23 +88,29 @@ class EnsembleTrust:
 
 
 def probe(
-    world: str, steps: int, positional: bool, members: int, seconds: float, conv_layers: int | None = None
+    world: str,
+    steps: int,
+    positional: bool,
+    members: int,
+    seconds: float,
+    conv_layers: int | None = None,
+    seed: int = 0,
 ) -> dict[str, Any]:
     """Train ``members`` models on one start-only dataset of ``world``; judge every way of trusting."""
     name = register_spec(OPEN_WORLDS[world])
     env = make_world(name)
-    dataset, _ = collect(name, steps, seed=0, restart_probability=0.0)
+    dataset, _ = collect(name, steps, seed=seed, restart_probability=0.0)
     adopt_dataset(env, dataset)  # the exact graph in the dataset's cell codes
     exact = exact_verdicts(env)
     spec = replace(ModelSpec.from_description(env.description), positional=positional)
     if conv_layers is not None:
         spec = replace(spec, conv_layers=conv_layers)
     trained, fits = [], []
-    for seed in range(members):
+    for member_seed in range(seed, seed + members):
         t0 = time.perf_counter()
-        result = train_world_model(dataset, spec, EXTERNAL_RECIPE.train_config(seed, seconds))
+        result = train_world_model(dataset, spec, EXTERNAL_RECIPE.train_config(member_seed, seconds))
         trained.append(result.dynamics)
-        fits.append({"seed": seed, "seconds": round(time.perf_counter() - t0),
+        fits.append({"seed": member_seed, "seconds": round(time.perf_counter() - t0),
                      "holdout_exact": result.metrics.holdout_exact_accuracy,
                      "refit_exact": result.metrics.refit_exact_fraction})  # fmt: skip
     description = env.description
@@ -116,7 +122,7 @@ def probe(
     for k in range(2, members + 1):
         ways[f"guard+ens{k}"] = EnsembleTrust(trained[:k], guard, ask_guard=True)
         ways[f"ens{k}"] = EnsembleTrust(trained[:k], guard, ask_guard=False)
-    report: dict[str, Any] = {"world": world, "steps": steps, "positional": positional,
+    report: dict[str, Any] = {"world": world, "steps": steps, "seed": seed, "positional": positional,
                               "conv_layers": spec.conv_layers,
                               "observed": observed_fraction(dataset, exact), "members": fits}  # fmt: skip
     for way, dynamics in ways.items():
@@ -138,10 +144,14 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=EXTERNAL_RECIPE.train_seconds)
     parser.add_argument("--no-positional", dest="positional", action="store_false",
                         help="train without the learned position map")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=0,
+                        help="exploration seed; members train with seeds seed, seed + 1, ...")  # fmt: skip
     parser.add_argument("--conv-layers", type=int, default=None,
                         help="3x3 convolutions of the model (default: the recipe's)")  # fmt: skip
     args = parser.parse_args()
-    report = probe(args.world, args.steps, args.positional, args.members, args.seconds, args.conv_layers)
+    report = probe(
+        args.world, args.steps, args.positional, args.members, args.seconds, args.conv_layers, args.seed
+    )
     print(json.dumps(report))
 
 
