@@ -143,8 +143,7 @@ def collect(
     with it code for code); new cells get the next codes.
     """
     first = open_world(env_id, noops)
-    if cell_names and isinstance(first, GymWorld):
-        first.codebook.extend_to(tuple(cell_names))
+    adopt_cell_names(first, cell_names)
     make_env = first.sibling if isinstance(first, GymWorld) else (lambda: open_world(env_id, noops))
     return explore(
         make_env,
@@ -156,10 +155,15 @@ def collect(
     )
 
 
+def adopt_cell_names(env: GridWorldEnv, cell_names: Sequence[str]) -> None:
+    """Give a world we did not write these cell categories, in this code order (ours keep theirs)."""
+    if isinstance(env, GymWorld) and cell_names:
+        env.codebook.extend_to(tuple(cell_names))
+
+
 def adopt_dataset(env: GridWorldEnv, dataset: TransitionDataset) -> None:
     """Give a world we did not write the cell categories its dataset was recorded with."""
-    if isinstance(env, GymWorld) and dataset.cell_names:
-        env.codebook.extend_to(dataset.cell_names)
+    adopt_cell_names(env, dataset.cell_names)
 
 
 def train(

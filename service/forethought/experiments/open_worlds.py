@@ -111,9 +111,9 @@ def start_only_budget(
     then ``bisections`` halvings of the gap. The budget to use is the largest one within the line
     (see :func:`largest_within`)."""
     tried: list[tuple[int, float]] = []
+    codes = exact.graph.info.get("cell_names", ())  # the data coded as the exact graph is
 
     def observe(steps: int) -> bool:
-        codes = exact.graph.info.get("cell_names", ())  # the data coded as the exact graph is
         dataset, _ = collect(name, steps, seed=seed, restart_probability=0.0, cell_names=codes)
         tried.append((steps, observed_fraction(dataset, exact)))
         return tried[-1][1] <= 1.0 - UNOBSERVED_AT_LEAST
