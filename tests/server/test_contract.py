@@ -1,8 +1,9 @@
 """Contract tests: schemathesis over every operation of the live server (uvicorn on 127.0.0.1).
 
 Checks: every schemathesis check but ``positive_data_acceptance`` (see schemathesis.toml beside
-this file), response_schema_conformance and not_a_server_error among them: no 5xx, no answer
-that breaks the committed OpenAPI document. The removal operation runs last, on its own, since
+this file), response_schema_conformance and not_a_server_error among them: no 5xx (but the
+documented 503 of a query to a scenario still being built), no answer that breaks the committed
+OpenAPI document. The removal operation runs last, on its own, since
 schemathesis reuses the names it has seen and would remove the scenarios the others query.
 """
 
